@@ -1,0 +1,34 @@
+"""biglide-jax: a differentiable JAX simulator and gain tuner for the Biglide robot."""
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+from ._errors import BiglideError, ConfigError, GainError, ParameterError, WorkspaceError
+from ._params import PARAM_INFO, PARAM_NAMES, Params, load_params, paper_params, params_from_mapping, validate
+from ._kinematics import (
+    check_pose, dgm, igm, jacobian, jacobian_inv, joint_force, joint_velocity,
+    operational_force, operational_velocity, pose_flags, singularity_distances, strut_c,
+)
+from ._dynamics import (
+    forward_dynamics, inverse_dynamics, joint_inertia, mass_matrix, nonlinear_forces,
+    operational_inertia,
+)
+from ._plants import AbstractPlant, ElasticPlant, Measurement, RigidPlant
+from ._modes import (
+    Modes, calibrate, calibrate_damping, calibrate_stiffness, elastic_mode_frequencies,
+    lower_mode_damping_ratio, mode_map, modes,
+)
+from ._trajectories import (
+    PAPER_TRAJECTORIES, AbstractTrajectory, Hold, Path, Quintic, RefSample, check_reference,
+    paper_trajectory,
+)
+from ._controllers import (
+    CONTROLLERS, CTC, DEFAULT_OMEGA, SIGN_MODES, SMC, AbstractController, CTCGains, Gains,
+    PIDGains, PIDJoint, PIDOp, SMCBackstepping, SMCBSGains, SMCGains, check_omega,
+    controller_class, make_controller, payload_demand, switching,
+)
+from ._closedloop import (
+    FAILURE_REASONS, FAILURE_TEXT, Rollout, SolverConfig, equilibrium_state, failure_reason,
+    initial_state, rollout,
+)

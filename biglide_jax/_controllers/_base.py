@@ -1,0 +1,127 @@
+"""The controller interface, per-axis gain pytrees, and the switching functions."""
+
+from __future__ import annotations
+
+import abc
+import dataclasses
+from typing import ClassVar, Mapping
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+from .._errors import ConfigError, GainError
+from .._params import Params
+from .._plants import Measurement
+from .._trajectories import RefSample
+
+SIGN_MODES = ("exact", "tanh", "sat")
+
+
+def switching(S, eps, mode: str):
+    """sgn(S) of eq. 29 (``exact``), ``tanh(S/eps)``, or the saturation ``sat(S/eps)``."""
+    if mode == "exact":
+        return jnp.sign(S)
+    if mode == "tanh":
+        return jnp.tanh(S / eps)
+    if mode == "sat":
+        return jnp.clip(S / eps, -1.0, 1.0)
+    raise ConfigError(f"unknown sign mode {mode!r}; allowed: {', '.join(SIGN_MODES)}")
+
+
+class Gains(eqx.Module):
+    """Per-axis gains (every field a 2-vector). Subclasses list their fields as ``KEYS``."""
+
+    KEYS: ClassVar[tuple[str, ...]] = ()
+
+    def as_dict(self) -> dict[str, list[float]]:
+        return {k: np.asarray(getattr(self, k), dtype=float).tolist() for k in self.KEYS}
+
+    @classmethod
+    def from_mapping(cls, data: Mapping, base: "Gains | None" = None, source: str = "gains"):
+        """Gains from ``{key: scalar or [x, y]}``; missing keys are taken from ``base``."""
+        if not isinstance(data, Mapping):
+            raise GainError(f"{source}: expected an object of gain keys, got {type(data).__name__}")
+        unknown = sorted(set(data) - set(cls.KEYS))
+        if unknown:
+            raise GainError(
+                f"{source}: unknown gain key(s) {', '.join(unknown)}; allowed: {', '.join(cls.KEYS)}"
+            )
+        values = {}
+        for k in cls.KEYS:
+            if k in data:
+                values[k] = _per_axis(k, data[k], source)
+            elif base is not None:
+                values[k] = jnp.asarray(getattr(base, k), dtype=float)
+            else:
+                raise GainError(f"{source}: missing gain key {k!r}; required: {', '.join(cls.KEYS)}")
+        return cls(**values)
+
+    def check(self, source: str = "gains"):
+        """Refuse negative or non-finite gains (outside jit)."""
+        for k in self.KEYS:
+            _per_axis(k, np.asarray(getattr(self, k)).tolist(), source)
+        return self
+
+    def replace(self, **changes):
+        return dataclasses.replace(self, **changes)
+
+
+def _per_axis(key, value, source):
+    arr = np.asarray(value, dtype=object)
+    if arr.ndim == 0:
+        arr = np.array([value, value], dtype=object)
+    if arr.shape != (2,):
+        raise GainError(f"{source}: gain {key} = {value!r} must be a number or a list [x, y]")
+    try:
+        v = np.array([float(a) for a in arr])
+    except (TypeError, ValueError):
+        raise GainError(f"{source}: gain {key} = {value!r} is not a number") from None
+    if not np.all(np.isfinite(v)):
+        raise GainError(f"{source}: gain {key} = {value!r} must be finite")
+    if np.any(v < 0):
+        raise GainError(f"{source}: gain {key} = {value!r} must be >= 0")
+    if key == "eps" and np.any(v <= 0):
+        raise GainError(f"{source}: gain {key} = {value!r} must be > 0 (it divides S)")
+    return jnp.asarray(v)
+
+
+class AbstractController(eqx.Module):
+    """A control law ``force(gains, measurement, reference, state) -> (force, dstate)``.
+
+    ``model`` is the nominal model the law uses (MODEL.md: the paper's masses, no
+    payload); ``sign`` is how ``sgn`` is evaluated. ``n_state`` is the size of the
+    controller's own state (integrators).
+    """
+
+    model: Params
+    sign: str = eqx.field(static=True, default="tanh")
+
+    name: ClassVar[str]
+    gains_type: ClassVar[type]
+    n_state: ClassVar[int] = 0
+
+    def __check_init__(self):
+        if self.sign not in SIGN_MODES:
+            raise ConfigError(f"unknown sign mode {self.sign!r}; allowed: {', '.join(SIGN_MODES)}")
+
+    @abc.abstractmethod
+    def force(self, gains, meas: Measurement, ref: RefSample, state):
+        """The actuator forces and the derivative of the controller state."""
+
+    @abc.abstractmethod
+    def default_gains(self, omega: float, P0) -> Gains:
+        """Pole placement at ``omega`` (MODEL.md), effective masses at start pose ``P0``."""
+
+    @abc.abstractmethod
+    def poles(self, gains, P0) -> np.ndarray:
+        """Nominal closed-loop poles, an array [axis, pole] (complex)."""
+
+    def init_state(self):
+        return jnp.zeros(self.n_state)
+
+    def for_root_solve(self) -> "AbstractController":
+        """A single-valued version for equilibrium solves (the exact sign is set-valued at 0)."""
+        if self.sign == "exact":
+            return dataclasses.replace(self, sign="tanh")
+        return self

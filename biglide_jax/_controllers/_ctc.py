@@ -1,0 +1,45 @@
+r"""Computed torque control (eqs. 34-36).
+
+:math:`\Gamma = M(\hat P)\lambda + N(\hat P, \dot{\hat P})`,
+:math:`\lambda = \ddot P_d + k_d \dot e + k_p e + k_i \int e`, :math:`e = P_d - \hat P`.
+The nominal error dynamics :math:`\dddot{\,\int e} \ldots` have the characteristic
+polynomial :math:`s^3 + k_d s^2 + k_p s + k_i`: :math:`k_p = 3\omega^2`,
+:math:`k_d = 3\omega`, :math:`k_i = \omega^3` put a triple pole at :math:`-\omega`.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+from .._dynamics import inverse_dynamics
+from ._base import AbstractController, Gains
+
+
+class CTCGains(Gains):
+    KEYS = ("kp", "kd", "ki")
+    kp: jnp.ndarray
+    kd: jnp.ndarray
+    ki: jnp.ndarray
+
+
+class CTC(AbstractController):
+    """``ctc``: feedback linearisation with the nominal model and a PID outer loop."""
+
+    name = "ctc"
+    gains_type = CTCGains
+    n_state = 2
+
+    def force(self, gains, meas, ref, state):
+        e = ref.P - meas.P
+        de = ref.dP - meas.dP
+        lam = ref.ddP + gains.kd * de + gains.kp * e + gains.ki * state
+        return inverse_dynamics(self.model, meas.P, meas.dP, lam), e
+
+    def default_gains(self, omega, P0):
+        one = jnp.ones(2)
+        return CTCGains(kp=3.0 * omega**2 * one, kd=3.0 * omega * one, ki=omega**3 * one)
+
+    def poles(self, gains, P0):
+        return np.stack([np.roots([1.0, float(gains.kd[i]), float(gains.kp[i]), float(gains.ki[i])])
+                         for i in range(2)])

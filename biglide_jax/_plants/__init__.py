@@ -1,0 +1,6 @@
+from ._base import AbstractPlant, Measurement
+from ._elastic import ElasticPlant
+from ._friction import exact_friction, smooth_friction
+from ._rigid import RigidPlant
+
+__all__ = ["AbstractPlant", "ElasticPlant", "Measurement", "RigidPlant", "exact_friction", "smooth_friction"]
