@@ -30,5 +30,7 @@ from ._controllers import (
 )
 from ._closedloop import (
     FAILURE_REASONS, FAILURE_TEXT, Rollout, SolverConfig, equilibrium_state, failure_reason,
-    initial_state, rollout,
+    initial_state, linearised_eigenvalues, rollout,
 )
+from ._batch import criteria_rows, run_batch, stack, vmapped_rollout
+from ._simulate import PLANTS, SimResult, make_gains, make_plant, make_trajectory, simulate

@@ -308,3 +308,22 @@ def _sampled(loop, x0, c0, flag0, T, rate, cfg, n_save):
     extra = dict(ts=ts, P=P, P_ref=P_ref, force=F) if n_save > 0 else {}
     return Rollout(iae=cost[:2], isv=cost[2:], failure=flags, t_end=t_end, state0=x0,
                    final_state=xT, **extra)
+
+
+def linearised_eigenvalues(plant, controller, gains, P0):
+    """Eigenvalues of the closed loop linearised at its rest state holding ``P0``.
+
+    A positive real part means the loop is unstable there however small the motion: this
+    is how the report explains a divergence (for example the joint resonance).
+    Returns ``(eigenvalues, equilibrium failure flag)``.
+    """
+    x, c, flag = equilibrium_state(plant, controller, gains, P0)
+    loop = _Loop(plant.for_root_solve(), controller.for_root_solve(), gains, Hold(P0))
+    n = x.shape[0]
+
+    def field(z):
+        dx, dc, _ = loop.vector_field(0.0, (z[:n], z[n:], jnp.zeros(4)), None)
+        return jnp.concatenate([dx, dc])
+
+    A = jax.jacfwd(field)(jnp.concatenate([x, c]))
+    return jnp.linalg.eigvals(A), flag

@@ -152,6 +152,8 @@ def paper_params() -> Params:
 
 
 def _scalar_ok(name: str, value: Any) -> float:
+    if isinstance(value, (str, bytes, bool)):  # a quoted "0.05" or a true is a typo, not a number
+        raise ParameterError(f"parameter {name} = {value!r} is not a number")
     try:
         v = float(value)
     except (TypeError, ValueError):
@@ -201,7 +203,7 @@ def validate(params: Params) -> Params:
     if np.any(mask):
         bad("y_min", "y_min + y_margin must be < a (the workspace would be empty)", mask)
     need = vals["x_max"] + vals["a"]
-    mask = vals["stroke"] < need
+    mask = vals["stroke"] < need * (1.0 - 1e-12)  # equal is allowed, up to rounding
     if np.any(mask):
         bad("stroke", f"must be >= x_max + a = {float(np.ravel(need)[0]):g} m so the "
                       "stroke contains the workspace", mask)

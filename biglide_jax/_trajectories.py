@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._errors import ConfigError, WorkspaceError
-from ._kinematics import check_pose
+from ._kinematics import check_pose, pose_flags
 
 
 class RefSample(eqx.Module):
@@ -152,7 +152,11 @@ def check_reference(params, traj: AbstractTrajectory, samples: int = 2001):
             raise WorkspaceError(f"move_time = {mt} s must be finite and > 0")
     ts = np.linspace(0.0, traj.horizon, samples)
     Ps = np.asarray(jax.vmap(lambda t: traj(t).P)(jnp.asarray(ts)))
-    for t, P in zip(ts, Ps):
+    flags = np.asarray(pose_flags(params, jnp.asarray(Ps)))
+    outside_x = np.abs(Ps[:, 0]) > float(params.x_max)
+    bad = np.flatnonzero((flags != 0) | outside_x | ~np.all(np.isfinite(Ps), axis=1))
+    # Only the first offending sample needs the full message.
+    for t, P in zip(ts[bad[:1]], Ps[bad[:1]]):
         try:
             check_pose(params, P, "reference", x_limit=True)
         except WorkspaceError as err:

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._errors import ConfigError, GainError
-from .._params import Params
+from .._params import Params, as_jnp
 from .._plants import Measurement
 from .._trajectories import RefSample
 
@@ -50,7 +50,7 @@ class Gains(eqx.Module):
         values = {}
         for k in cls.KEYS:
             if k in data:
-                values[k] = _per_axis(k, data[k], source)
+                values[k] = _per_axis(k, data[k], source, cls.KEYS)
             elif base is not None:
                 values[k] = jnp.asarray(getattr(base, k), dtype=float)
             else:
@@ -60,29 +60,34 @@ class Gains(eqx.Module):
     def check(self, source: str = "gains"):
         """Refuse negative or non-finite gains (outside jit)."""
         for k in self.KEYS:
-            _per_axis(k, np.asarray(getattr(self, k)).tolist(), source)
+            _per_axis(k, np.asarray(getattr(self, k)).tolist(), source, self.KEYS)
         return self
 
     def replace(self, **changes):
         return dataclasses.replace(self, **changes)
 
 
-def _per_axis(key, value, source):
+def _per_axis(key, value, source, keys=()):
+    where = f"{source}: gain {key}"
+    hint = f" (gain keys: {', '.join(keys)})" if keys else ""
+    if isinstance(value, (str, bytes, bool)) or (
+            isinstance(value, (list, tuple)) and any(isinstance(v, (str, bytes, bool)) for v in value)):
+        raise GainError(f"{where} = {value!r} is not a number{hint}")
     arr = np.asarray(value, dtype=object)
     if arr.ndim == 0:
         arr = np.array([value, value], dtype=object)
     if arr.shape != (2,):
-        raise GainError(f"{source}: gain {key} = {value!r} must be a number or a list [x, y]")
+        raise GainError(f"{where} = {value!r} must be a number or a list [x, y]{hint}")
     try:
         v = np.array([float(a) for a in arr])
     except (TypeError, ValueError):
-        raise GainError(f"{source}: gain {key} = {value!r} is not a number") from None
+        raise GainError(f"{where} = {value!r} is not a number{hint}") from None
     if not np.all(np.isfinite(v)):
-        raise GainError(f"{source}: gain {key} = {value!r} must be finite")
+        raise GainError(f"{where} = {value!r} must be finite{hint}")
     if np.any(v < 0):
-        raise GainError(f"{source}: gain {key} = {value!r} must be >= 0")
+        raise GainError(f"{where} = {value!r} must be >= 0{hint}")
     if key == "eps" and np.any(v <= 0):
-        raise GainError(f"{source}: gain {key} = {value!r} must be > 0 (it divides S)")
+        raise GainError(f"{where} = {value!r} must be > 0 (it divides S){hint}")
     return jnp.asarray(v)
 
 
@@ -94,7 +99,8 @@ class AbstractController(eqx.Module):
     controller's own state (integrators).
     """
 
-    model: Params
+    # Array leaves (not Python floats), so jit traces the model instead of baking it in.
+    model: Params = eqx.field(converter=as_jnp)
     sign: str = eqx.field(static=True, default="tanh")
 
     name: ClassVar[str]

@@ -18,6 +18,7 @@ import jax.numpy as jnp
 
 from .._dynamics import forward_dynamics, nonlinear_forces
 from .._errors import ConfigError
+from .._params import as_jnp
 from .._kinematics import dgm, igm, joint_velocity, operational_velocity
 from ._base import AbstractPlant, Measurement
 from ._friction import exact_friction, smooth_friction
@@ -41,7 +42,7 @@ class ElasticPlant(AbstractPlant):
             raise ConfigError(
                 f"unknown measurement {measurement!r}; allowed: {', '.join(MEASUREMENTS)}"
             )
-        self.params = params if gravity else params.replace(g=0.0)
+        self.params = as_jnp(params if gravity else params.replace(g=0.0))
         self.dm = jnp.asarray(dm, dtype=float)
         self.friction = friction
         self.measurement = measurement

@@ -5,6 +5,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from .._dynamics import forward_dynamics, nonlinear_forces
+from .._params import as_jnp
 from .._kinematics import igm, joint_velocity
 from ._base import AbstractPlant, Measurement
 
@@ -15,7 +16,7 @@ class RigidPlant(AbstractPlant):
     n_pos = 2
 
     def __init__(self, params, dm=0.0):
-        self.params = params
+        self.params = as_jnp(params)
         self.dm = jnp.asarray(dm, dtype=float)
 
     def vector_field(self, state, force):

@@ -1,0 +1,119 @@
+"""Figures from simulation results (matplotlib, no display needed)."""
+
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+COLORS = {"pid-joint": "C0", "pid-op": "C1", "ctc": "C2", "smc": "C3", "smc-bs": "C4"}
+
+
+def _finite(ts, *arrays):
+    mask = np.isfinite(ts)
+    return (ts[mask],) + tuple(a[mask] for a in arrays)
+
+
+def response_figure(series: dict, title: str, path):
+    """Like the paper's Figs 3-6: (a) x-y response against the set point, (b) tracking
+    error norm, (c) Gamma_1 and (d) Gamma_2 for each controller of ``series``.
+
+    ``series`` maps a controller name to ``dict(ts, P, P_ref, force, failure)``.
+    """
+    fig, axes = plt.subplots(2, 2, figsize=(11, 8))
+    ax_xy, ax_err, ax_f1, ax_f2 = axes.ravel()
+    ref_drawn = False
+    for name, s in series.items():
+        ts, P, P_ref, F = _finite(s["ts"], s["P"], s["P_ref"], s["force"])
+        label = name if not s.get("failure") else f"{name} (fails: {s['failure']})"
+        c = COLORS.get(name)
+        if not ref_drawn and len(ts):
+            ax_xy.plot(P_ref[:, 0] * 1e3, P_ref[:, 1] * 1e3, "k--", lw=2, label="set point")
+            ref_drawn = True
+        ax_xy.plot(P[:, 0] * 1e3, P[:, 1] * 1e3, color=c, label=label)
+        ax_err.semilogy(ts, np.maximum(np.linalg.norm(P_ref - P, axis=1) * 1e3, 1e-9), color=c, label=name)
+        ax_f1.plot(ts, F[:, 0], color=c, label=name)
+        ax_f2.plot(ts, F[:, 1], color=c, label=name)
+    ax_xy.set(xlabel="x (mm)", ylabel="y (mm)", title="(a) response in the (x, y) plane")
+    ax_err.set(xlabel="t (s)", ylabel="|P_d - P| (mm)", title="(b) tracking error")
+    ax_f1.set(xlabel="t (s)", ylabel="Gamma_1 (N)", title="(c) actuator 1 force")
+    ax_f2.set(xlabel="t (s)", ylabel="Gamma_2 (N)", title="(d) actuator 2 force")
+    ax_xy.legend(fontsize=7)
+    ax_err.legend(fontsize=7)
+    for ax in axes.ravel():
+        ax.grid(alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def criteria_bars(rows: list[dict], dm: float, title: str, path):
+    """Like the paper's Figs 7-8: IAE (x, y) and ISV (1, 2) per trajectory and controller.
+
+    Failed rollouts are drawn as hatched bars at the axis top, labelled "fail".
+    """
+    sel = [r for r in rows if abs(r["dm"] - dm) < 1e-12]
+    ctrls = list(dict.fromkeys(r["controller"] for r in sel))
+    trajs = list(dict.fromkeys(r["trajectory"] for r in sel))
+    fig, axes = plt.subplots(2, 2, figsize=(12, 7))
+    width = 0.8 / max(len(ctrls), 1)
+    for ax, key, label in zip(axes.ravel(), ("iae_x", "iae_y", "isv_1", "isv_2"),
+                              ("IAE x (m s)", "IAE y (m s)", "ISV 1 (N^2 s)", "ISV 2 (N^2 s)")):
+        finite = [r[key] for r in sel if np.isfinite(r[key]) and r[key] > 0]
+        top = max(finite) * 3 if finite else 1.0
+        bottom = min(finite) / 3 if finite else 1e-9
+        for j, c in enumerate(ctrls):
+            for i, t in enumerate(trajs):
+                r = next(r for r in sel if r["controller"] == c and r["trajectory"] == t)
+                x = i + (j - (len(ctrls) - 1) / 2) * width
+                if np.isfinite(r[key]):
+                    ax.bar(x, max(r[key], bottom), width, color=COLORS.get(c), label=c if i == 0 else None)
+                else:
+                    ax.bar(x, top, width, color="white", edgecolor=COLORS.get(c), hatch="//",
+                           label=c if i == 0 else None)
+                    ax.text(x, bottom * 1.2, "fail", rotation=90, fontsize=6, ha="center")
+        ax.set_yscale("log")
+        ax.set_ylim(bottom, top)
+        ax.set_xticks(range(len(trajs)), trajs)
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3, axis="y")
+    axes[0, 0].legend(fontsize=7, ncol=2)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def capacity_figure(capacity: dict, dm_max: float, path):
+    """Payload capacity (kg) per controller and plant: the largest dm tracked on T1-T4."""
+    plants = list(capacity)
+    ctrls = list(next(iter(capacity.values())))
+    fig, ax = plt.subplots(figsize=(9, 4.5))
+    width = 0.8 / len(plants)
+    for j, plant in enumerate(plants):
+        vals = [capacity[plant][c] for c in ctrls]
+        xs = np.arange(len(ctrls)) + (j - (len(plants) - 1) / 2) * width
+        bars = ax.bar(xs, [max(v, 0.0) for v in vals], width, label=f"{plant} plant")
+        for x, v in zip(xs, vals):
+            ax.text(x, max(v, 0.0) + 0.01, "unstable at 0" if v < 0 else f"{v:.3f}",
+                    ha="center", fontsize=7, rotation=90 if v < 0 else 0)
+        del bars
+    ax.axhline(dm_max, color="k", ls="--", lw=1, label=f"paper payload {dm_max} kg")
+    ax.set_xticks(range(len(ctrls)), ctrls)
+    ax.set_ylabel("largest payload tracked on T1-T4 (kg)")
+    ax.set_ylim(0, dm_max * 1.25)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3, axis="y")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def simulation_figure(res, title: str, path):
+    """One simulation: x-y response against the set point, errors, both actuator forces."""
+    response_figure({res.controller: dict(ts=res.ts, P=res.P, P_ref=res.P_ref, force=res.force,
+                                          failure=res.failure)}, title, path)

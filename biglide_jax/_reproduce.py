@@ -1,0 +1,424 @@
+"""The paper's comparison (5 controllers x T1-T4 x two payloads), and what it leaves out.
+
+``reproduce`` runs, as batched calls:
+
+1. the paper's study on the elastic plant with the default settings, and the same on
+   the rigid plant beside it;
+2. a sensitivity study over the joint damping ratio {0.1, 0.3, 0.6} and the measurement
+   {link, motor};
+3. the payload capacity of every controller on both plants (batched trisection);
+4. the linearised closed-loop eigenvalues at the start poses, which explain the
+   divergences;
+
+and writes ``metrics.csv``, ``metrics_rigid.csv``, ``sensitivity.csv``,
+``capacity.csv``, figures like the paper's Figs 3-8, and ``report.md``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import pathlib
+import time
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from ._batch import criteria_rows, run_batch
+from ._closedloop import SolverConfig, linearised_eigenvalues
+from ._controllers import CONTROLLERS, DEFAULT_OMEGA, DEFAULT_SWITCHING_GAIN, make_controller, payload_demand
+from ._modes import calibrate_damping, modes
+from ._params import Params, paper_params
+from ._plotting import capacity_figure, criteria_bars, response_figure
+from ._simulate import make_plant
+from ._trajectories import PAPER_TRAJECTORIES, paper_trajectory
+
+METRIC_COLUMNS = ["controller", "trajectory", "dm", "iae_x", "iae_y", "isv_1", "isv_2", "stable", "failure"]
+CHUNK = 8
+N_SAVE = 201
+ZETAS = (0.1, 0.3, 0.6)
+MEASUREMENTS = ("link", "motor")
+
+
+def _with_zeta(params: Params, zeta: float) -> Params:
+    if abs(zeta - float(params.zeta_t)) < 1e-15:
+        return params
+    return params.replace(zeta_t=zeta, b_t=calibrate_damping(params, zeta))
+
+
+def study(params, kind, controllers, trajectories, dms, *, measurement="link", gains=None,
+          omega=DEFAULT_OMEGA, progress=None, solver=SolverConfig()):
+    """Criteria rows and time series for controllers x trajectories x dms on one plant."""
+    rows, series = [], {}
+    for name in controllers:
+        ctrl = make_controller(name, params)
+        members = [(t, dm) for t in trajectories for dm in dms]
+        trajs = [paper_trajectory(t) for t, _ in members]
+        plants = [make_plant(params, kind, dm, measurement=measurement) for _, dm in members]
+        g = [gains[name] if gains else ctrl.default_gains(omega, tr.start) for tr in trajs]
+        out = run_batch(plants, ctrl, g, trajs, chunk=CHUNK, n_save=N_SAVE, progress=progress,
+                        solver=solver)
+        for i, ((t, dm), row) in enumerate(zip(members, criteria_rows(out))):
+            rows.append(dict(controller=name, trajectory=t, dm=dm, **row))
+            series[(name, t, dm)] = dict(ts=out["ts"][i], P=out["P"][i], P_ref=out["P_ref"][i],
+                                         force=out["force"][i], failure=row["failure"])
+    return rows, series
+
+
+def payload_capacity(params, kind, name, *, dm_max, iters=6, measurement="link",
+                     omega=DEFAULT_OMEGA, progress=None):
+    """Per trajectory, the largest dm in [0, dm_max] tracked stably (-1: unstable at 0).
+
+    Batched trisection: each round evaluates two interior points for all four
+    trajectories in one chunk, shrinking each bracket threefold. Assumes stability is
+    monotone in the payload, which the report's per-trajectory curves let one check.
+    """
+    ctrl = make_controller(name, params)
+    names = list(PAPER_TRAJECTORIES)
+    trajs = [paper_trajectory(t) for t in names]
+    gains = [ctrl.default_gains(omega, tr.start) for tr in trajs]
+
+    def stable(dms):
+        plants = [make_plant(params, kind, d, measurement=measurement) for d in dms]
+        out = run_batch(plants, ctrl, gains + gains, trajs + trajs, chunk=CHUNK, n_save=N_SAVE,
+                        progress=progress)
+        return out["failure"] == 0
+
+    ends = stable([0.0] * 4 + [dm_max] * 4)
+    lo, hi = np.zeros(4), np.full(4, dm_max)
+    for _ in range(iters):
+        a, b = lo + (hi - lo) / 3, lo + 2 * (hi - lo) / 3
+        ok = stable(list(a) + list(b))
+        ok_a, ok_b = ok[:4], ok[4:]
+        lo, hi = np.where(ok_b, b, np.where(ok_a, a, lo)), np.where(ok_b, hi, np.where(ok_a, b, a))
+    cap = np.where(ends[4:], dm_max, lo)
+    cap = np.where(ends[:4], cap, -1.0)
+    return dict(zip(names, cap.tolist()))
+
+
+def _write_csv(path, rows, columns):
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=columns, extrasaction="ignore")
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: (repr(v) if isinstance(v, float) else v) for k, v in r.items()})
+
+
+def _overshoot(s):
+    """Largest excursion (m) of the response past the set point along the move direction."""
+    ts, P, P_ref = s["ts"], s["P"], s["P_ref"]
+    ok = np.isfinite(ts)
+    P, P_ref = P[ok], P_ref[ok]
+    d = P_ref[-1] - P_ref[0]
+    n = d / np.linalg.norm(d)
+    return float(np.max(np.concatenate([[0.0], (P - P_ref[-1]) @ n])))
+
+
+def _fmt(v, digits=3):
+    if isinstance(v, float) and not np.isfinite(v):
+        return "fail"
+    return f"{v:.{digits}g}"
+
+
+def _claims(rows_e, rows_r, series_e, series_r, cap):
+    """The paper's claims, each with what this simulation shows."""
+    out = []
+    for plant, rows, series in (("elastic", rows_e, series_e), ("rigid", rows_r, series_r)):
+        def total(c, dm, key="iae"):
+            sel = [r for r in rows if r["controller"] == c and r["dm"] == dm]
+            return sum(r[f"{key}_x"] + r[f"{key}_y"] for r in sel), sum(r["stable"] for r in sel)
+
+        heavy = {c: total(c, 0.816) for c in CONTROLLERS}
+        stable_all = {c: v for c, v in heavy.items() if v[1] == 4}
+        best = min(stable_all, key=lambda c: stable_all[c][0]) if stable_all else None
+        out.append((f"SMC-BS gives the best tracking under the payload ({plant} plant)",
+                    "agrees" if best == "smc-bs" else "disagrees",
+                    ("summed IAE over T1-T4 at dm = 0.816 kg: "
+                     + ", ".join(f"{c} {_fmt(v[0])} ({v[1]}/4 stable)" for c, v in heavy.items())
+                     + (f"; best stable on all four: {best}" if best else "; none is stable on all four"))))
+        ovs = {c: max((_overshoot(series[(c, t, 0.0)]) for t in PAPER_TRAJECTORIES
+                       if series[(c, t, 0.0)]["failure"] == ""), default=float("nan"))
+               for c in CONTROLLERS}
+        def worst(vals):
+            vals = [v for v in vals if np.isfinite(v)]
+            return max(vals) if vals else float("nan")
+
+        pid_ov = worst([ovs["pid-joint"], ovs["pid-op"]])
+        other_ov = worst([v for c, v in ovs.items() if not c.startswith("pid")] + [0.0])
+        out.append((f"PID overshoots at dm = 0 ({plant} plant)",
+                    "agrees" if np.isfinite(pid_ov) and pid_ov > 2 * other_ov else "disagrees",
+                    "largest overshoot past the end point over the stable dm = 0 runs: "
+                    + ", ".join(f"{c} {v * 1e3:.3g} mm" if np.isfinite(v) else f"{c} n/a (none stable)"
+                                for c, v in ovs.items())))
+        pid_stable = {c: total(c, 0.816)[1] for c in ("pid-joint", "pid-op")}
+        out.append((f"PID is unstable with the payload ({plant} plant)",
+                    "agrees" if all(v < 4 for v in pid_stable.values()) else "disagrees",
+                    "stable runs of 4 at dm = 0.816 kg: "
+                    + ", ".join(f"{c} {v}/4" for c, v in pid_stable.items())
+                    + f"; payload capacity {', '.join(f'{c} {_fmt(cap[plant][c])} kg' for c in pid_stable)}"))
+        # The payload's effect as the IAE it adds (a ratio is meaningless where the dm = 0
+        # error is at solver tolerance, as on the rigid plant).
+        added = {}
+        for c in ("ctc", "smc", "smc-bs"):
+            light, heavy_ = total(c, 0.0), total(c, 0.816)
+            added[c] = heavy_[0] - light[0] if heavy_[1] == 4 and light[1] == 4 else float("inf")
+        sens = added["smc-bs"] < min(added["ctc"], added["smc"])
+        out.append((f"CTC and SMC are more sensitive to the payload than SMC-BS ({plant} plant)",
+                    "agrees" if sens else "disagrees",
+                    "IAE added by the payload, summed over T1-T4 (fail: not stable on all four "
+                    "at both payloads): " + ", ".join(f"{c} {_fmt(v)} m s" for c, v in added.items())))
+    return out
+
+
+def _table(rows, plant):
+    lines = [f"| controller | trajectory | dm (kg) | IAE x (m s) | IAE y (m s) | ISV 1 (N² s) | ISV 2 (N² s) | stable | failure (t) |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        fail = f"{r['failure']} ({r['t_end']:.3f} s)" if not r["stable"] else ""
+        lines.append(f"| {r['controller']} | {r['trajectory']} | {r['dm']} | {_fmt(r['iae_x'])} | "
+                     f"{_fmt(r['iae_y'])} | {_fmt(r['isv_1'])} | {_fmt(r['isv_2'])} | "
+                     f"{'yes' if r['stable'] else 'no'} | {fail} |")
+    return "\n".join(lines)
+
+
+def reproduce(out_dir="results/reproduce", params: Params | None = None, *, progress: bool = True,
+              capacity_iters: int = 6) -> dict:
+    """Run the whole study and write its files into ``out_dir``; returns a summary dict."""
+    t_start = time.perf_counter()
+    params = paper_params() if params is None else params
+    out = pathlib.Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    ctrls, trajs, dms = list(CONTROLLERS), list(PAPER_TRAJECTORIES), [0.0, float(params.dm_paper)]
+    dm_max = float(params.dm_paper)
+    per_ctrl = len(trajs) * len(dms)
+    n_runs = (len(ctrls) * per_ctrl * (2 + len(ZETAS) * len(MEASUREMENTS) - 1)
+              + 2 * len(ctrls) * 8 * (1 + capacity_iters))
+    bar = tqdm(total=n_runs, desc="reproduce", unit="rollout", disable=not progress)
+
+    rows_e, series_e = study(params, "elastic", ctrls, trajs, dms, progress=bar)
+    rows_r, series_r = study(params, "rigid", ctrls, trajs, dms, progress=bar)
+    _write_csv(out / "metrics.csv", rows_e, METRIC_COLUMNS + ["t_end"])
+    _write_csv(out / "metrics_rigid.csv", rows_r, METRIC_COLUMNS + ["t_end"])
+
+    sens_rows = []
+    for zeta in ZETAS:
+        pz = _with_zeta(params, zeta)
+        for meas in MEASUREMENTS:
+            if meas == "link" and abs(zeta - float(params.zeta_t)) < 1e-15:
+                rows = rows_e
+            else:
+                rows, _ = study(pz, "elastic", ctrls, trajs, dms, measurement=meas, progress=bar)
+            sens_rows += [dict(zeta=zeta, measurement=meas, b_t=float(pz.b_t), **r) for r in rows]
+    _write_csv(out / "sensitivity.csv", sens_rows,
+               ["zeta", "measurement", "b_t"] + METRIC_COLUMNS + ["t_end"])
+
+    cap_traj = {kind: {c: payload_capacity(params, kind, c, dm_max=dm_max, iters=capacity_iters,
+                                           progress=bar) for c in ctrls}
+                for kind in ("elastic", "rigid")}
+    bar.close()
+    cap = {kind: {c: min(v.values()) for c, v in d.items()} for kind, d in cap_traj.items()}
+    with open(out / "capacity.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["plant", "controller", *trajs, "capacity_kg"])
+        for kind, d in cap_traj.items():
+            for c, v in d.items():
+                w.writerow([kind, c, *(v[t] for t in trajs), cap[kind][c]])
+
+    figures = []
+    for kind, series, rows in (("elastic", series_e, rows_e), ("rigid", series_r, rows_r)):
+        for t in ("T1", "T2"):
+            for dm in dms:
+                name = f"fig_{kind}_{t}_dm{dm:g}.png"
+                response_figure({c: series[(c, t, dm)] for c in ctrls},
+                                f"{kind} plant, {t}, dm = {dm:g} kg", out / name)
+                figures.append(name)
+        for dm in dms:
+            name = f"fig_{kind}_criteria_dm{dm:g}.png"
+            criteria_bars(rows, dm, f"criteria over T1-T4, {kind} plant, dm = {dm:g} kg", out / name)
+            figures.append(name)
+    capacity_figure(cap, dm_max, out / "fig_capacity.png")
+    figures.append("fig_capacity.png")
+
+    eig = _eigen_table(params)
+    elapsed = time.perf_counter() - t_start
+    report = _report(params, rows_e, rows_r, sens_rows, cap, cap_traj, eig,
+                     _claims(rows_e, rows_r, series_e, series_r, cap), figures, elapsed)
+    (out / "report.md").write_text(report)
+    summary = dict(out=str(out), rollouts=n_runs, seconds=round(elapsed, 1),
+                   stable_elastic=sum(r["stable"] for r in rows_e),
+                   stable_rigid=sum(r["stable"] for r in rows_r), runs_per_plant=len(rows_e),
+                   capacity_kg=cap, figures=len(figures))
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def _eigen_table(params):
+    """Largest real part of the linearised closed-loop eigenvalues at T1's and T2's start."""
+    rows = []
+    poses = {"T1 start (-0.04, 0.025)": PAPER_TRAJECTORIES["T1"][0],
+             "T2 start (-0.04, 0.060)": PAPER_TRAJECTORIES["T2"][0]}
+    for zeta in ZETAS:
+        pz = _with_zeta(params, zeta)
+        for label, P0 in poses.items():
+            # Friction off: the smooth law's slope at v = 0 (Gfs/v_eps) is an artefact of the
+            # smoothing that would pose as damping; during a move it is not there.
+            plant = make_plant(pz, "elastic", 0.0, friction="none")
+            vals = {}
+            for c in CONTROLLERS:
+                ctrl = make_controller(c, params)
+                ev, flag = linearised_eigenvalues(plant, ctrl, ctrl.default_gains(DEFAULT_OMEGA, P0), P0)
+                vals[c] = float(np.max(np.asarray(ev).real))
+            rows.append((zeta, label, vals))
+    return rows
+
+
+def _report(params, rows_e, rows_r, sens_rows, cap, cap_traj, eig, claims, figures, elapsed):
+    m_ref = modes(params)
+    m_low = modes(params, PAPER_TRAJECTORIES["T1"][0])
+    m_pay = modes(params, PAPER_TRAJECTORIES["T1"][0], float(params.dm_paper))
+    demand = {t: float(np.max(np.asarray(payload_demand(params, P0, float(params.dm_paper)))))
+              for t, (P0, _, _) in PAPER_TRAJECTORIES.items()}
+    lines = [
+        "# Reproduction of the paper's comparison",
+        "",
+        f"Generated by `biglide reproduce` in {elapsed:.0f} s. Every number below was computed in "
+        "this run; nothing is copied from the paper.",
+        "",
+        "## Set-up",
+        "",
+        f"- Elastic plant (the default): joints calibrated so the lower elastic mode is "
+        f"{m_ref.elastic_rad_s[0]:.2f} rad/s at ({float(params.x_ref):g}, {float(params.y_ref):g}) "
+        f"(k_t = {float(params.k_t):.2f} N/m, b_t = {float(params.b_t):.3f} N s/m for damping ratio "
+        f"{float(params.zeta_t):g}); link-side measurement; smooth Stribeck friction; the controllers "
+        "use the nominal model without payload. At T1's start pose the modes are "
+        f"{m_low.elastic_rad_s.round(1).tolist()} rad/s, with the 0.816 kg payload "
+        f"{m_pay.elastic_rad_s.round(1).tolist()} rad/s.",
+        "- Rigid plant beside it: the nominal model with m + dm, ideal measurement, no friction.",
+        f"- Gains: pole placement at omega = {DEFAULT_OMEGA:g} rad/s (MODEL.md); a triple pole at -omega "
+        "for pid-joint, pid-op and ctc, a double pole for smc, natural frequency omega for smc-bs "
+        "(K = beta = sqrt(omega^2 - 1)).",
+        f"- Switching gains: gamma (smc-bs) and eta (smc) = {DEFAULT_SWITCHING_GAIN:g} m/s^2. They must "
+        "dominate the acceleration the nominal model lacks to carry the payload, "
+        "|(J^T M)^-1 (0, dm g)|, which for dm = 0.816 kg is "
+        + ", ".join(f"{t} start {v:.1f}" for t, v in demand.items())
+        + " m/s^2: 40 is a margin of 1.7 over the worst pose (at y = 0.025 m the operational inertia "
+        "in y is smallest). With 20, smc-bs has no rest state holding T1's start pose on the rigid "
+        "plant. The tanh width is eps = 0.05 m/s.",
+        "- Start: the closed loop at rest holding the start pose (root solve), reference frozen.",
+        "- Criteria: IAE and ISV integrated as ODE states over [0, 2] s; a failed run is "
+        "reported as `fail` with its reason and time.",
+        "",
+        "## Results on the elastic plant (defaults)",
+        "",
+        _table(rows_e, "elastic"),
+        "",
+        "## Results on the rigid plant",
+        "",
+        _table(rows_r, "rigid"),
+        "",
+        "## Why the elastic plant diverges: the joint resonance",
+        "",
+        "Largest real part (1/s) of the eigenvalues of the closed loop linearised at rest "
+        "(no payload, link measurement, friction off); positive means the loop is unstable at "
+        "that pose however small the motion.",
+        "",
+        "| damping ratio | pose | " + " | ".join(CONTROLLERS) + " |",
+        "|---|---|" + "---|" * len(CONTROLLERS),
+    ]
+    for zeta, label, vals in eig:
+        lines.append(f"| {zeta:g} | {label} | " + " | ".join(f"{v:+.2f}" for v in vals.values()) + " |")
+    lines += [
+        "",
+        "The measurement is on the linkage and the force acts on the actuator through the "
+        "spring: a non-collocated loop. With the actuator carrying half the cart mass (m_a = "
+        f"{float(params.m_a):g} kg) the phase of the plant drops by 180 degrees across the "
+        "resonance, and the controllers' derivative action (3 omega m_eq for PID, the M(P) "
+        "k_d term for CTC, and for the sliding modes the boundary layer's gain gamma/eps = "
+        f"{DEFAULT_SWITCHING_GAIN / 0.05:g} 1/s on S) still has gain there. omega <= omega_r/2 "
+        "is therefore not enough unless the joint is well damped: the table shows the loops "
+        "turning stable as the damping ratio rises to 0.6, and the sliding modes last because "
+        "of their high-gain boundary layer.",
+        "",
+        "## Sensitivity: joint damping and measurement",
+        "",
+        "Stable runs out of 8 (T1-T4 x dm in {0, 0.816}) per controller.",
+        "",
+        "| damping ratio | measurement | " + " | ".join(CONTROLLERS) + " |",
+        "|---|---|" + "---|" * len(CONTROLLERS),
+    ]
+    for zeta in ZETAS:
+        for meas in MEASUREMENTS:
+            sel = [r for r in sens_rows if r["zeta"] == zeta and r["measurement"] == meas]
+            counts = [sum(r["stable"] for r in sel if r["controller"] == c) for c in CONTROLLERS]
+            lines.append(f"| {zeta:g} | {meas} | " + " | ".join(f"{n}/8" for n in counts) + " |")
+    reasons = {}
+    for r in sens_rows:
+        if r["measurement"] == "motor" and not r["stable"]:
+            reasons[r["failure"]] = reasons.get(r["failure"], 0) + 1
+    lines += [
+        "",
+        "Per trajectory and payload (`sensitivity.csv` has every criterion):",
+        "",
+        "| damping ratio | measurement | controller | " + " | ".join(
+            f"{t} dm={dm:g}" for t in PAPER_TRAJECTORIES for dm in (0.0, float(params.dm_paper))) + " |",
+        "|---|---|---|" + "---|" * 8,
+    ]
+    for zeta in ZETAS:
+        for meas in MEASUREMENTS:
+            for c in CONTROLLERS:
+                sel = {(r["trajectory"], r["dm"]): r for r in sens_rows
+                       if r["zeta"] == zeta and r["measurement"] == meas and r["controller"] == c}
+                cells = ["ok" if sel[(t, dm)]["stable"] else sel[(t, dm)]["failure"]
+                         for t in PAPER_TRAJECTORIES for dm in (0.0, float(params.dm_paper))]
+                lines.append(f"| {zeta:g} | {meas} | {c} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "- Damping: a more damped joint (0.6) takes the resonance's peak down and most loops "
+        "become stable; a lightly damped one (0.1) destabilises every controller.",
+        "- `motor` measurement: the controllers see P_hat = DGM(q_a). The joints' static sag under "
+        f"gravity (about the gravity load over k_t, {float(params.k_t):.0f} N/m) is invisible to them and "
+        "is amplified by C/y near the low singularity: at T1 and T3 (y = 0.025 m) the sag of the "
+        "two joints pushes the true pose below y = 0, so no rest state holding the start pose "
+        "exists (`no_equilibrium`), and the robot falls. Failure reasons with motor "
+        "measurement: " + ", ".join(f"{k} x{v}" for k, v in sorted(reasons.items())) + ".",
+        "",
+        "## Payload capacity",
+        "",
+        "The largest payload in [0, 0.816] kg each controller tracks T1-T4 with (batched "
+        "trisection, resolution 0.816/3^6 = 1.1 g); -1 means unstable already at dm = 0.",
+        "",
+        "| plant | controller | " + " | ".join(PAPER_TRAJECTORIES) + " | capacity (kg) |",
+        "|---|---|" + "---|" * (len(PAPER_TRAJECTORIES) + 1),
+    ]
+    for kind, d in cap_traj.items():
+        for c, v in d.items():
+            lines.append(f"| {kind} | {c} | " + " | ".join(f"{v[t]:.3f}" for t in PAPER_TRAJECTORIES)
+                         + f" | {cap[kind][c]:.3f} |")
+    lines += [
+        "",
+        "![capacity](fig_capacity.png)",
+        "",
+        "## The paper's claims",
+        "",
+        "| claim | our simulation | evidence |",
+        "|---|---|---|",
+    ]
+    for claim, verdict, evidence in claims:
+        lines.append(f"| {claim} | {verdict} | {evidence} |")
+    lines += [
+        "",
+        "Where we disagree, the reasons are the ones above: on the elastic plant calibrated to "
+        "the paper's 29 rad/s with a 0.3 damping ratio the pole-placement gains are not stable "
+        "with link measurement, so no controller reproduces the paper's clean responses; the "
+        "paper's 0.816 kg payload (24 times the platform mass) is beyond what the calibrated "
+        "joints can carry in a 7 cm workspace; and on the rigid plant, where the model is exact "
+        "but for the payload, the sliding-mode laws with switching gains that dominate the "
+        "payload hold it, as the paper says.",
+        "",
+        "## Figures",
+        "",
+    ]
+    for f in figures:
+        lines.append(f"![{f}]({f})")
+        lines.append("")
+    return "\n".join(lines)

@@ -1,0 +1,480 @@
+"""The closed loop (``bj.rollout``): accuracy, convergence, gradients, batching, failure.
+
+What is checked, and why each check can fail:
+
+* ``ctc`` on the rigid plant with ``dm = 0``, started on the trajectory, is an exact
+  feedback linearisation: the tracking error is pure integration error, so it must be at
+  solver tolerance and shrink when the tolerance tightens (MODEL.md, "Checks").
+* The criteria (IAE, ISV) are converged at the default tolerances: halving them changes
+  them by < 0.1 % (the ``SolverConfig`` docstring promises this).
+* Gradients of the criteria with respect to every gain of every controller, by reverse
+  mode (``jax.jacrev``, ``RecursiveCheckpointAdjoint``) and forward mode (``jax.jacfwd``,
+  ``adjoint="forward"``), equal central finite differences; under ``jax.vmap`` over a
+  batch of gain sets they equal the unbatched ones, fixed-step and adaptive.
+* A diverging member of a batch changes nothing for the others; a failed rollout is
+  flagged with a reason and a time and never produces NaN.
+* The ``tanh`` / ``sat`` switching tends to the exact sign as ``eps -> 0`` (sampled mode).
+
+Runtime is dominated by XLA compilation (each static solver configuration and each
+derivative is a separate compile); horizons are short and compiled functions are cached.
+The full gradient matrix (fixed-step vmapped gradients of every controller) is split so
+the default run stays short; the remaining members are marked ``slow``.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import biglide_jax as bj
+
+PARAMS = bj.paper_params()
+ROLLOUT = eqx.filter_jit(bj.rollout)
+
+# A short T1-like move (low, near the low singularity, where the coupling is strongest),
+# finished inside the horizon so the hold phase is in the criteria too.
+SHORT_T1 = bj.Quintic((-0.04, 0.025), (0.04, 0.025), move_time=0.4, horizon=0.5)
+
+FIXED = bj.SolverConfig(solver="tsit5", dt=1e-3, max_steps=1000)
+FIXED_FWD = bj.SolverConfig(solver="tsit5", dt=1e-3, max_steps=1000, adjoint="forward")
+ADAPTIVE_TIGHT = bj.SolverConfig(rtol=1e-10, atol=1e-13, max_steps=20000)
+
+
+def _elastic_zeta06(dm=0.0):
+    """The elastic plant with the lower mode damped at 0.6 (stable for the pole placers)."""
+    return bj.ElasticPlant(PARAMS.replace(b_t=bj.calibrate_damping(PARAMS, 0.6)), dm)
+
+
+def _np(tree):
+    return jax.tree.map(np.asarray, tree)
+
+
+# --------------------------------------------------------------------------------------
+# 1. ctc on the rigid nominal plant tracks to solver tolerance
+# --------------------------------------------------------------------------------------
+
+
+def test_ctc_on_trajectory_tracks_to_solver_tolerance():
+    traj = bj.paper_trajectory("T1", horizon=1.0)
+    plant = bj.RigidPlant(PARAMS, 0.0)
+    ctrl = bj.make_controller("ctc", PARAMS)
+    gains = ctrl.default_gains(10.0, traj.start)
+    results = {}
+    for tol in [(1e-7, 1e-10), (1e-10, 1e-13)]:
+        cfg = bj.SolverConfig(rtol=tol[0], atol=tol[1])
+        r = _np(ROLLOUT(plant, ctrl, gains, traj, solver=cfg, n_save=201))
+        assert r.failure == 0
+        assert r.t_end == pytest.approx(traj.horizon)
+        # At dm = 0 the equilibrium start is exactly on the trajectory, at rest.
+        np.testing.assert_allclose(r.state0[:2], np.asarray(traj.start), rtol=0, atol=1e-13)
+        np.testing.assert_allclose(r.state0[2:], 0.0, atol=1e-13)
+        assert np.all(np.isfinite(r.P)) and r.P.shape == (201, 2)
+        # The reference really moves (otherwise zero error would be trivial).
+        assert np.ptp(r.P_ref[:, 0]) == pytest.approx(0.08, rel=1e-9)
+        max_err = float(np.max(np.abs(r.P - r.P_ref)))
+        results[tol] = (max_err, float(np.sum(r.iae)))
+    (e_loose, iae_loose), (e_tight, iae_tight) = results[(1e-7, 1e-10)], results[(1e-10, 1e-13)]
+    # Default tolerance: errors far below a micrometre (the motion is 80 mm).
+    assert e_loose < 1e-8, results
+    assert iae_loose < 1e-6, results
+    assert e_tight < 1e-11, results
+    assert iae_tight < 1e-8, results
+    # And they are integration error: they shrink with the tolerance.
+    assert e_tight < 0.05 * e_loose, results
+    assert iae_tight < 0.1 * iae_loose, results
+
+
+def test_ctc_tracking_error_is_not_trivially_zero_with_payload():
+    """The same run with an unmodelled payload has errors many orders larger (sanity)."""
+    traj = bj.paper_trajectory("T1", horizon=1.0)
+    ctrl = bj.make_controller("ctc", PARAMS)
+    gains = ctrl.default_gains(10.0, traj.start)
+    r0 = ROLLOUT(bj.RigidPlant(PARAMS, 0.0), ctrl, gains, traj)
+    r3 = ROLLOUT(bj.RigidPlant(PARAMS, 0.3), ctrl, gains, traj)
+    assert int(r0.failure) == 0 and int(r3.failure) == 0
+    assert float(jnp.sum(r3.iae)) > 1e3 * float(jnp.sum(r0.iae))
+
+
+# --------------------------------------------------------------------------------------
+# 2. Criteria converge with the solver tolerance
+# --------------------------------------------------------------------------------------
+
+CONVERGENCE_CASES = {
+    "ctc-elastic-zeta0.6-T2": ("ctc", _elastic_zeta06, "T2"),
+    "smc-bs-elastic-zeta0.6-T2": ("smc-bs", _elastic_zeta06, "T2"),
+    "pid-joint-rigid-dm0.3-T2": ("pid-joint", lambda: bj.RigidPlant(PARAMS, 0.3), "T2"),
+}
+
+
+@pytest.mark.parametrize("case", list(CONVERGENCE_CASES))
+def test_criteria_converge_when_tolerances_halve(case):
+    name, make_plant, tname = CONVERGENCE_CASES[case]
+    traj = bj.paper_trajectory(tname)  # the full 2 s horizon
+    plant = make_plant()
+    ctrl = bj.make_controller(name, PARAMS)
+    gains = ctrl.default_gains(10.0, traj.start)
+    default = bj.SolverConfig()
+    half = bj.SolverConfig(rtol=default.rtol / 2, atol=default.atol / 2)
+    r1 = _np(ROLLOUT(plant, ctrl, gains, traj, solver=default))
+    r2 = _np(ROLLOUT(plant, ctrl, gains, traj, solver=half))
+    assert r1.failure == 0 and r2.failure == 0, (bj.failure_reason(r1.failure), bj.failure_reason(r2.failure))
+    for key in ("iae", "isv"):
+        a, b = getattr(r1, key), getattr(r2, key)
+        assert np.all(np.isfinite(a)) and np.all(a > 0), (key, a)
+        rel = np.abs(a - b) / np.abs(b)
+        assert np.all(rel < 1e-3), (key, a, b, rel)
+
+
+# --------------------------------------------------------------------------------------
+# 3. Gradients: reverse and forward mode against finite differences, batched and not
+# --------------------------------------------------------------------------------------
+
+
+def _flat(gains):
+    return jnp.concatenate([jnp.asarray(getattr(gains, k), dtype=float) for k in gains.KEYS])
+
+
+def _unflat(template, v):
+    return template.replace(**{k: v[2 * i: 2 * i + 2] for i, k in enumerate(template.KEYS)})
+
+
+def _gain_batch(name, traj):
+    """Three different, stable gain sets: the default and two distorted ones."""
+    ctrl = bj.make_controller(name, PARAMS)
+    g = ctrl.default_gains(10.0, traj.start)
+    v0 = _flat(g)
+    n = v0.shape[0]
+    f1 = 1.0 + 0.15 * jnp.cos(jnp.arange(n))  # 0.85 .. 1.15, per gain and axis
+    f2 = 1.0 + 0.2 * jnp.sin(1.0 + 2.0 * jnp.arange(n))
+    return ctrl, g, jnp.stack([v0, v0 * f1, v0 * f2])
+
+
+@functools.lru_cache(maxsize=None)
+def _grad_problem(name, cfg_key):
+    """Compiled primal / jacrev / jacfwd (single and vmapped) of [sum IAE, sum ISV].
+
+    ``cfg_key`` is "fixed" (Tsit5, dt = 1 ms) or "adaptive" (rtol 1e-10). Each function is
+    built lazily so a test compiles only what it uses.
+    """
+    plant = bj.RigidPlant(PARAMS, 0.3)  # an unmodelled payload: errors are not zero
+    traj = SHORT_T1
+    ctrl, g, V = _gain_batch(name, traj)
+    if cfg_key == "fixed":
+        rev_cfg, fwd_cfg = FIXED, FIXED_FWD
+    else:
+        rev_cfg = ADAPTIVE_TIGHT
+        fwd_cfg = bj.SolverConfig(rtol=1e-10, atol=1e-13, max_steps=20000, adjoint="forward")
+
+    def crit(v, cfg):
+        r = bj.rollout(plant, ctrl, _unflat(g, v), traj, solver=cfg)
+        return jnp.stack([jnp.sum(r.iae), jnp.sum(r.isv)])
+
+    crit_rev = functools.partial(crit, cfg=rev_cfg)
+    crit_fwd = functools.partial(crit, cfg=fwd_cfg)
+    builders = {
+        "primal": lambda: jax.jit(crit_fwd),
+        "failure": lambda: jax.jit(lambda v: bj.rollout(plant, ctrl, _unflat(g, v), traj,
+                                                        solver=fwd_cfg).failure),
+        "rev": lambda: jax.jit(jax.jacrev(crit_rev)),
+        "fwd": lambda: jax.jit(jax.jacfwd(crit_fwd)),
+        "vrev": lambda: jax.jit(jax.vmap(jax.jacrev(crit_rev))),
+        "vfwd": lambda: jax.jit(jax.vmap(jax.jacfwd(crit_fwd))),
+    }
+    cache = {}
+
+    def get(kind):
+        if kind not in cache:
+            cache[kind] = builders[kind]()
+        return cache[kind]
+
+    return get, V
+
+
+def _central_fd(f, v, rel_step):
+    cols = []
+    for i in range(v.shape[0]):
+        h = rel_step * abs(float(v[i]))
+        cols.append((np.asarray(f(v.at[i].add(h))) - np.asarray(f(v.at[i].add(-h)))) / (2 * h))
+    return np.stack(cols, axis=1)  # [output, gain]
+
+
+def _assert_grad_close(ad, ref, v, rtol, what):
+    """Compare scaled sensitivities v_k dJ/dv_k per criterion (the gains have mixed units).
+
+    Each entry must agree to ``rtol`` relative, with a floor of 1e-6 of the largest
+    sensitivity of that criterion (for gains that hardly matter).
+    """
+    ad, ref, v = np.asarray(ad), np.asarray(ref), np.asarray(v)
+    s_ad, s_ref = ad * v, ref * v
+    floor = 1e-6 * np.max(np.abs(s_ref), axis=1, keepdims=True)
+    err = np.abs(s_ad - s_ref)
+    ok = err <= rtol * np.abs(s_ref) + floor
+    assert np.all(np.isfinite(ad)), (what, ad)
+    assert np.all(ok), f"{what}: max rel err {np.max(err / (np.abs(s_ref) + floor)):.3g}\nAD {s_ad}\nref {s_ref}"
+
+
+ALL_CONTROLLERS = list(bj.CONTROLLERS)
+
+
+@pytest.mark.parametrize("name", ALL_CONTROLLERS)
+def test_gradients_match_finite_differences(name):
+    """Single rollout, fixed step: jacrev and jacfwd of [IAE, ISV] vs central FD, every gain."""
+    get, V = _grad_problem(name, "fixed")
+    v = V[0]
+    assert int(get("failure")(v)) == 0
+    J = np.asarray(get("primal")(v))
+    assert np.all(np.isfinite(J)) and np.all(J > 0)
+    fd = _central_fd(get("primal"), v, 1e-5)
+    assert np.max(np.abs(fd * np.asarray(v))) > 0
+    rev = get("rev")(v)
+    fwd = get("fwd")(v)
+    _assert_grad_close(rev, fd, v, 1e-4, f"{name} jacrev vs FD")
+    _assert_grad_close(fwd, fd, v, 1e-4, f"{name} jacfwd vs FD")
+    # The two modes differentiate the same discrete solve: they agree to rounding.
+    _assert_grad_close(rev, fwd, v, 1e-9, f"{name} jacrev vs jacfwd")
+
+
+# vmapped fixed-step gradients: two controllers by default (one with an integrator and a
+# gain-dependent equilibrium start, one with a switching law), the rest marked slow.
+VMAP_DEFAULT = ("pid-joint", "smc-bs")
+VMAP_PARAMS = [
+    pytest.param(name, marks=() if name in VMAP_DEFAULT else pytest.mark.slow)
+    for name in ALL_CONTROLLERS
+]
+
+
+@pytest.mark.parametrize("name", VMAP_PARAMS)
+def test_vmapped_gradients_equal_unbatched_and_fd(name):
+    """jax.vmap over 3 gain sets: each member's gradient is its unbatched gradient and FD."""
+    get, V = _grad_problem(name, "fixed")
+    vrev = np.asarray(get("vrev")(V))
+    vfwd = np.asarray(get("vfwd")(V))
+    assert vrev.shape == (3, 2, V.shape[1])
+    for b in range(3):
+        v = V[b]
+        assert int(get("failure")(v)) == 0
+        rev = np.asarray(get("rev")(v))
+        _assert_grad_close(vrev[b], rev, v, 1e-10, f"{name}[{b}] vmapped jacrev vs unbatched")
+        _assert_grad_close(vfwd[b], rev, v, 1e-9, f"{name}[{b}] vmapped jacfwd vs unbatched jacrev")
+        fd = _central_fd(get("primal"), v, 1e-5)
+        _assert_grad_close(vrev[b], fd, v, 1e-4, f"{name}[{b}] vmapped jacrev vs FD")
+    # The three gain sets really differ in their gradients (the batch is not degenerate).
+    assert np.max(np.abs(vrev[1] - vrev[0])) > 1e-3 * np.max(np.abs(vrev[0]))
+
+
+ADAPTIVE_DEFAULT = ("smc-bs",)
+ADAPTIVE_PARAMS = [
+    pytest.param(name, marks=() if name in ADAPTIVE_DEFAULT else pytest.mark.slow)
+    for name in ALL_CONTROLLERS
+]
+
+
+@pytest.mark.parametrize("name", ADAPTIVE_PARAMS)
+def test_vmapped_adaptive_gradients_equal_unbatched(name):
+    """Adaptive steps (rtol 1e-10): vmapped gradients equal the unbatched ones to 1e-8.
+
+    Under vmap every member keeps its own step-size sequence; a batched adjoint that mixes
+    them (or drops the finished members' cotangents) would show here. The adaptive
+    gradient must also match finite differences (FD of an adaptive solve is noisy at the
+    level of the tolerance, so a larger step).
+    """
+    get, V = _grad_problem(name, "adaptive")
+    vrev = np.asarray(get("vrev")(V))
+    vfwd = np.asarray(get("vfwd")(V))
+    for b in range(3):
+        v = V[b]
+        rev = np.asarray(get("rev")(v))
+        fwd = np.asarray(get("fwd")(v))
+        _assert_grad_close(vrev[b], rev, v, 1e-8, f"{name}[{b}] adaptive vmapped jacrev vs unbatched")
+        _assert_grad_close(vfwd[b], fwd, v, 1e-8, f"{name}[{b}] adaptive vmapped jacfwd vs unbatched")
+        _assert_grad_close(rev, fwd, v, 1e-6, f"{name}[{b}] adaptive jacrev vs jacfwd")
+    fd = _central_fd(get("primal"), V[0], 1e-4)
+    _assert_grad_close(vrev[0], fd, V[0], 1e-4, f"{name} adaptive jacrev vs FD")
+
+
+# --------------------------------------------------------------------------------------
+# 4. A diverging batch member does not touch the others
+# --------------------------------------------------------------------------------------
+
+
+def test_diverging_batch_member_leaves_the_others_untouched():
+    """ctc from rest with a 0.3 kg payload: omega = 10 rad/s falls, 20 and 30 hold it."""
+    traj = bj.paper_trajectory("T1", horizon=0.5)
+    plant = bj.RigidPlant(PARAMS, 0.3)
+    ctrl = bj.make_controller("ctc", PARAMS)
+    g = ctrl.default_gains(10.0, traj.start)
+
+    def run(w):
+        gains = g.replace(kp=g.kp * w**2, kd=g.kd * w, ki=g.ki * w**3)
+        return bj.rollout(plant, ctrl, gains, traj, start="rest", n_save=51)
+
+    ws = jnp.array([2.0, 1.0, 3.0])
+    batch = _np(eqx.filter_jit(jax.vmap(run))(ws))
+    single = eqx.filter_jit(run)
+    alone = [_np(single(w)) for w in ws]
+
+    assert batch.failure[1] != 0 and alone[1].failure != 0
+    assert "low_singularity" in bj.failure_reason(batch.failure[1])
+    assert batch.t_end[1] < traj.horizon
+    for b in (0, 2):
+        assert batch.failure[b] == 0 and alone[b].failure == 0
+        assert batch.t_end[b] == pytest.approx(traj.horizon)
+        for key in ("iae", "isv", "final_state", "P", "force"):
+            got, want = getattr(batch, key)[b], getattr(alone[b], key)
+            assert np.all(np.isfinite(got)), (b, key)
+            np.testing.assert_allclose(got, want, rtol=1e-12, atol=0, err_msg=f"member {b} {key}")
+    # The failing member: same flags and time alone and batched, finite criteria up to the
+    # failure, samples after it marked inf, nowhere NaN.
+    assert batch.failure[1] == alone[1].failure
+    np.testing.assert_allclose(batch.t_end[1], alone[1].t_end, rtol=1e-12)
+    np.testing.assert_allclose(batch.iae[1], alone[1].iae, rtol=1e-12)
+    for key in ("iae", "isv", "t_end", "final_state", "P", "P_ref", "force", "ts"):
+        assert not np.any(np.isnan(getattr(batch, key))), key
+    assert np.all(np.isfinite(batch.iae[1])) and np.all(np.isfinite(batch.isv[1]))
+    after = ~np.isfinite(batch.ts[1])
+    assert after.any() and np.all(np.isinf(batch.P[1][after]))
+    assert np.all(np.isfinite(batch.P[1][~after]))
+
+
+# --------------------------------------------------------------------------------------
+# 5. tanh / sat switching -> exact sign as eps -> 0 (sampled control)
+# --------------------------------------------------------------------------------------
+
+
+def test_boundary_layer_tends_to_exact_sign_in_sampled_mode():
+    """smc-bs at 500 Hz, rigid plant with a 0.3 kg payload, cold start.
+
+    At 500 Hz the exact-sign loop chatters (S moves by about gamma h = 0.08 m/s per
+    sample), so for eps much below that the IAE of the boundary-layer law is *not* a
+    smooth function of eps: the two runs coincide until the first sample at which
+    |S| < ~20 eps (where tanh(S/eps) differs from sign(S) in double precision) and then
+    part ways. What is monotone, and is checked: the time of the first disagreement
+    never decreases as eps decreases, the IAE difference vanishes once eps is below the
+    smallest sampled |S|, and it is small one decade before.
+    """
+    traj = bj.paper_trajectory("T1", horizon=0.5)
+    plant = bj.RigidPlant(PARAMS, 0.3)
+    eps_list = jnp.array([1e-2, 1e-3, 1e-4, 1e-6, 1e-8])
+    runs = {}
+    for sign in ("exact", "tanh", "sat"):
+        ctrl = bj.make_controller("smc-bs", PARAMS, sign=sign)
+        g = ctrl.default_gains(10.0, traj.start)
+        if sign == "exact":
+            runs[sign] = _np(ROLLOUT(plant, ctrl, g, traj, start="rest", sample_rate=500.0, n_save=1))
+            continue
+
+        def one(eps, ctrl=ctrl, g=g):
+            return bj.rollout(plant, ctrl, g.replace(eps=jnp.full(2, eps)), traj, start="rest",
+                              sample_rate=500.0, n_save=1)
+
+        runs[sign] = _np(eqx.filter_jit(jax.vmap(one))(eps_list))
+    ex = runs["exact"]
+    assert ex.failure == 0 and ex.force.shape == (250, 2)
+    assert np.all(np.isfinite(ex.force))
+    for sign in ("tanh", "sat"):
+        r = runs[sign]
+        assert np.all(r.failure == 0), r.failure
+        d_iae = np.sum(np.abs(r.iae - ex.iae), axis=1) / np.sum(ex.iae)
+        d_isv = np.sum(np.abs(r.isv - ex.isv), axis=1) / np.sum(ex.isv)
+        differs = np.any(np.abs(r.force - ex.force[None]) > 1e-9, axis=2)  # [eps, sample]
+        first = np.where(differs.any(axis=1), differs.argmax(axis=1), differs.shape[1])
+        assert np.all(np.diff(first) >= 0), (sign, first)
+        assert first[0] < 10, (sign, first)  # eps = 1e-2: the boundary layer acts at once
+        assert first[-1] == differs.shape[1], (sign, first)  # eps = 1e-8: never differs
+        assert d_iae[-1] < 1e-12 and d_isv[-1] < 1e-12, (sign, d_iae, d_isv)
+        assert d_iae[-2] < 1e-2 and d_isv[-2] < 1e-2, (sign, d_iae, d_isv)
+        assert d_iae[-2] < d_iae[0], (sign, d_iae)
+
+
+# --------------------------------------------------------------------------------------
+# 6. Failures are flagged, timed and never NaN
+# --------------------------------------------------------------------------------------
+
+
+def _check_failed(r, horizon, expect):
+    r = _np(r)
+    assert r.failure != 0
+    reason = bj.failure_reason(r.failure)
+    assert reason and expect in reason.split("+"), reason
+    for part in reason.split("+"):
+        assert bj.FAILURE_TEXT[part]
+    assert 0.0 <= r.t_end < horizon
+    for key in ("iae", "isv", "t_end", "final_state"):
+        assert not np.any(np.isnan(getattr(r, key))), (key, getattr(r, key))
+    assert np.all(np.isfinite(r.state0))
+    return r
+
+
+def test_failure_reason_decoding():
+    assert bj.failure_reason(0) == ""
+    for bit, name in bj.FAILURE_REASONS.items():
+        assert bj.failure_reason(bit) == name
+        assert name in bj.FAILURE_TEXT
+    both = sum(bj.FAILURE_REASONS)  # every bit at once
+    assert bj.failure_reason(both).split("+") == list(bj.FAILURE_REASONS.values())
+
+
+def test_ctc_with_paper_payload_from_rest_fails_cleanly():
+    """MODEL.md: ctc (omega = 10) falls into the low singularity from a cold start."""
+    traj = bj.paper_trajectory("T1", horizon=1.0)
+    ctrl = bj.make_controller("ctc", PARAMS)
+    gains = ctrl.default_gains(10.0, traj.start)
+    plant = bj.RigidPlant(PARAMS, 0.816)
+    r = _check_failed(ROLLOUT(plant, ctrl, gains, traj, start="rest", n_save=21), 1.0, "low_singularity")
+    assert np.all(np.isfinite(r.iae)) and np.all(r.iae > 0)
+    assert r.final_state[1] <= PARAMS.y_min + 1e-3  # it stopped at the margin, not far past
+    assert not np.any(np.isnan(r.P)) and np.isinf(r.P[-1]).all()
+    # Sampled control fails the same way, at a similar time.
+    rs = _check_failed(ROLLOUT(plant, ctrl, gains, traj, start="rest", sample_rate=200.0), 1.0,
+                       "low_singularity")
+    assert abs(rs.t_end - r.t_end) < 0.05
+
+
+def test_no_equilibrium_start_is_flagged_not_nan():
+    """smc-bs with gamma = 0.2 cannot hold the 0.816 kg payload anywhere in the workspace."""
+    traj = bj.paper_trajectory("T1", horizon=1.0)
+    ctrl = bj.make_controller("smc-bs", PARAMS)
+    gains = ctrl.default_gains(10.0, traj.start).replace(gamma=jnp.full(2, 0.2))
+    r = _check_failed(ROLLOUT(bj.RigidPlant(PARAMS, 0.816), ctrl, gains, traj), 1.0, "no_equilibrium")
+    assert not np.any(np.isnan(r.iae))
+
+
+# --------------------------------------------------------------------------------------
+# Found while writing the above (see the report): these check library behaviour directly.
+# --------------------------------------------------------------------------------------
+
+
+def test_equilibrium_start_with_a_steep_boundary_layer():
+    """A rest state exists for smc-bs with eps = 1e-3 (the tanh is steep but monotone).
+
+    With a 0.3 kg payload (demand ~8.6 m/s^2 < gamma = 40) smc-bs sits just below P0.
+    The Newton residual is ~1e-13 m/s^2 there; the solve must not be reported as failed.
+    """
+    traj = bj.paper_trajectory("T1", horizon=0.5)
+    plant = bj.RigidPlant(PARAMS, 0.3)
+    ctrl = bj.make_controller("smc-bs", PARAMS)
+    g = ctrl.default_gains(10.0, traj.start)
+    for eps in (1e-2, 1e-3, 1e-4):
+        x, c, flag = eqx.filter_jit(bj.equilibrium_state)(plant, ctrl, g.replace(eps=jnp.full(2, eps)),
+                                                          traj.start)
+        assert int(flag) == 0, (eps, x)
+        dy = float(x[1] - traj.start[1])
+        assert -1e-3 < dy < 0.0, (eps, dy)
+
+
+def test_rk4_fixed_step_matches_tsit5():
+    """``SolverConfig(solver="rk4", dt=...)`` is documented; it must run and be accurate."""
+    traj = SHORT_T1
+    plant = bj.RigidPlant(PARAMS, 0.3)
+    ctrl = bj.make_controller("ctc", PARAMS)
+    gains = ctrl.default_gains(10.0, traj.start)
+    r4 = _np(ROLLOUT(plant, ctrl, gains, traj, solver=bj.SolverConfig(solver="rk4", dt=1e-3)))
+    r5 = _np(ROLLOUT(plant, ctrl, gains, traj, solver=FIXED))
+    assert r4.failure == 0 and r5.failure == 0
+    np.testing.assert_allclose(r4.iae, r5.iae, rtol=1e-6)
+    np.testing.assert_allclose(r4.isv, r5.isv, rtol=1e-6)
