@@ -14,7 +14,7 @@ from ._dynamics import (
     forward_dynamics, inverse_dynamics, joint_inertia, mass_matrix, nonlinear_forces,
     operational_inertia,
 )
-from ._plants import AbstractPlant, ElasticPlant, Measurement, RigidPlant
+from ._plants import AbstractPlant, ElasticPlant, Measurement, RigidPlant, SensedPlant
 from ._modes import (
     Modes, calibrate, calibrate_damping, calibrate_stiffness, elastic_mode_frequencies,
     lower_mode_damping_ratio, mode_map, modes,

@@ -1,8 +1,11 @@
-"""Batched rollouts: one jitted, vmapped call over plants x gains x trajectories.
+"""Batched rollouts: one jitted, vmapped, sharded call over plants x gains x trajectories.
 
 Members are stacked into pytrees with a leading batch axis and run in fixed-size chunks
-(padded with copies of the first member), so one compilation serves every batch of a
-given (plant kind, controller, options) and memory stays bounded by the chunk size.
+(the last padded with copies of its first member), so one compilation serves every
+batch of a given (plant kind, controller, options) and memory stays bounded by the chunk
+size. Each chunk is sharded over all ``jax.devices()`` along a 1-D mesh of the batch
+axis; every member's computation is elementwise, so the results do not depend on the
+number of devices, the chunk size or the other members.
 """
 
 from __future__ import annotations
@@ -13,8 +16,12 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ._closedloop import Rollout, SolverConfig, failure_reason, rollout
+
+METRIC_KEYS = ("iae", "isv", "failure", "t_end")
+SERIES_KEYS = ("ts", "P", "P_ref", "force")
 
 
 def stack(trees: Sequence):
@@ -22,8 +29,8 @@ def stack(trees: Sequence):
     return jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *trees)
 
 
-def _take(tree, idx):
-    return jax.tree.map(lambda x: x[idx], tree)
+def batch_size(tree) -> int:
+    return int(jax.tree.leaves(tree)[0].shape[0])
 
 
 @eqx.filter_jit
@@ -37,33 +44,69 @@ def vmapped_rollout(plants, controller, gains, trajectories, *, start="equilibri
     return jax.vmap(one)(plants, gains, trajectories)
 
 
-def run_batch(plants: Sequence, controller, gains: Sequence, trajectories: Sequence, *,
-              chunk: int = 8, start: str = "equilibrium", sample_rate=None,
-              solver: SolverConfig = SolverConfig(), n_save: int = 0, progress=None) -> dict:
-    """Run ``len(plants)`` members (plants[i], gains[i], trajectories[i]) in chunks.
+def _mesh():
+    devices = jax.devices()
+    return Mesh(np.array(devices), ("batch",)) if len(devices) > 1 else None
+
+
+def _shard(tree, mesh):
+    if mesh is None:
+        return tree
+    sharding = NamedSharding(mesh, PartitionSpec("batch"))
+    return jax.tree.map(lambda x: jax.device_put(x, sharding), tree)
+
+
+def _chunk_of(tree, lo, hi, size):
+    """Members lo..hi-1, padded to ``size`` with copies of member lo."""
+    def take(x):
+        part = x[lo:hi]
+        if hi - lo < size:
+            pad = jnp.broadcast_to(x[lo], (size - (hi - lo),) + x.shape[1:])
+            part = jnp.concatenate([part, pad])
+        return part
+
+    return jax.tree.map(take, tree)
+
+
+def run_stacked(plants, controller, gains, trajectories, *, chunk: int = 256,
+                start: str = "equilibrium", sample_rate=None, solver: SolverConfig = SolverConfig(),
+                n_save: int = 0, progress=None, fixed_chunk: bool = False) -> dict:
+    """Run already stacked members (every leaf has the same leading length) in chunks.
+
+    A batch smaller than ``chunk`` runs as one smaller chunk unless ``fixed_chunk``, which
+    pads it to ``chunk`` so that batches of any size share one compilation.
 
     Returns numpy arrays keyed ``iae``, ``isv``, ``failure``, ``t_end`` (and the time
-    series when ``n_save`` > 0), each with a leading axis of the members.
+    series ``ts``, ``P``, ``P_ref``, ``force`` when ``n_save`` > 0).
     """
-    n = len(plants)
-    if not (len(gains) == len(trajectories) == n):
+    n = batch_size(plants)
+    if batch_size(gains) != n or batch_size(trajectories) != n:
         raise ValueError("plants, gains and trajectories must have one entry per member")
-    parts = []
+    mesh = _mesh()
+    n_dev = 1 if mesh is None else mesh.size
+    size = chunk if fixed_chunk else min(chunk, max(n, 1))
+    chunk = max(n_dev, -(-size // n_dev) * n_dev)
+    keys = METRIC_KEYS + (SERIES_KEYS if n_save > 0 else ())
+    parts = {k: [] for k in keys}
     for lo in range(0, n, chunk):
-        idx = list(range(lo, min(lo + chunk, n)))
-        pad = idx + [idx[0]] * (chunk - len(idx))
-        out = vmapped_rollout(stack([plants[i] for i in pad]), controller,
-                              stack([gains[i] for i in pad]),
-                              stack([trajectories[i] for i in pad]),
-                              start=start, sample_rate=sample_rate, solver=solver, n_save=n_save)
-        out = jax.tree.map(lambda x: np.asarray(x)[: len(idx)], out)
-        parts.append(out)
+        hi = min(lo + chunk, n)
+        args = [_shard(_chunk_of(t, lo, hi, chunk), mesh) for t in (plants, gains, trajectories)]
+        out = vmapped_rollout(args[0], controller, args[1], args[2], start=start,
+                              sample_rate=sample_rate, solver=solver, n_save=n_save)
+        for k in keys:
+            parts[k].append(np.asarray(getattr(out, k))[: hi - lo])
         if progress is not None:
-            progress.update(len(idx))
-    keys = ["iae", "isv", "failure", "t_end", "state0", "final_state"]
-    if n_save > 0:
-        keys += ["ts", "P", "P_ref", "force"]
-    return {k: np.concatenate([getattr(p, k) for p in parts]) for k in keys}
+            progress.update(hi - lo)
+    return {k: np.concatenate(v) for k, v in parts.items()}
+
+
+def run_batch(plants: Sequence, controller, gains: Sequence, trajectories: Sequence, *,
+              chunk: int = 8, **kwargs) -> dict:
+    """Run ``len(plants)`` members (plants[i], gains[i], trajectories[i]); see :func:`run_stacked`."""
+    if not (len(gains) == len(trajectories) == len(plants)):
+        raise ValueError("plants, gains and trajectories must have one entry per member")
+    return run_stacked(stack(plants), controller, stack(gains), stack(trajectories),
+                       chunk=chunk, **kwargs)
 
 
 def criteria_rows(result: dict) -> list[dict]:

@@ -161,7 +161,7 @@ class _Loop(eqx.Module):
 
     def outputs(self, t, x, c):
         ref = self.trajectory(t)
-        F, dc = self.controller.force(self.gains, self.plant.measure(x), ref, c)
+        F, dc = self.controller.force(self.gains, self.plant.measure_at(t, x), ref, c)
         return ref, F, dc
 
     def vector_field(self, t, y, _):

@@ -235,6 +235,81 @@ def cmd_reproduce(args):
     return 0
 
 
+# --------------------------------------------------------------------------- eval
+def _write_table(rows, path):
+    import pandas as pd
+
+    path = pathlib.Path(path)
+    frame = pd.DataFrame(rows)
+    if path.suffix.lower() == ".parquet":
+        frame.to_parquet(path, index=False)
+    elif path.suffix.lower() == ".csv":
+        frame.to_csv(path, index=False)
+    else:
+        from ._errors import ConfigError
+
+        raise ConfigError(f"--out {str(path)!r}: unknown format {path.suffix!r}; allowed: .csv, .parquet")
+
+
+def cmd_eval(args):
+    from tqdm.auto import tqdm
+
+    from ._eval import evaluate, parse_gain_table, read_table
+    from ._errors import ConfigError
+
+    p = _load_params(args)
+    if pathlib.Path(args.out).suffix.lower() not in (".csv", ".parquet"):
+        raise ConfigError(f"--out {args.out!r}: unknown format; allowed: .csv, .parquet")
+    table = parse_gain_table(read_table(args.gains), args.controller, skip_invalid=args.skip_invalid,
+                             source=f"gains file {args.gains!r}")
+    for msg in table.problems.values():
+        print(f"skipped: {msg}", file=sys.stderr)
+    trajs = [t.strip().upper() for t in args.trajectories.split(",") if t.strip()]
+    from ._trajectories import paper_trajectory
+
+    for t in trajs:
+        paper_trajectory(t)
+    from ._simulate import check_payload
+
+    dms = [check_payload(v) for v in args.dm.split(",")]
+    n = int(table.valid.sum()) * len(trajs) * len(dms)
+    bar = tqdm(total=n, desc=f"eval {args.controller}", unit="rollout", disable=args.no_progress)
+    res = evaluate(args.controller, table, trajectories=trajs, dms=dms, params=p, plant=args.plant,
+                   measurement=args.measure, sign=args.sign, chunk=args.chunk, progress=bar)
+    bar.close()
+    _write_table(res["rows"], args.out)
+    stable = sum(r["stable"] for r in res["rows"])
+    print(f"wrote {len(res['rows'])} rows to {args.out} ({res['rollouts']} rollouts, {stable} stable, "
+          f"{int((~table.valid).sum())} gain rows skipped) in {res['seconds']:.1f} s; "
+          f"marginal throughput {res['marginal_rollouts_per_s']:.0f} rollouts/s")
+    return 0
+
+
+# --------------------------------------------------------------------------- sweep
+def cmd_sweep(args):
+    from ._sweep import run_sweep
+
+    p = _load_params(args)
+    from ._sweep import load_config
+
+    cfg = load_config(args.config, {"chunk": args.chunk} if args.chunk else None)
+    gains = _gains_arg(args.gains) if args.gains else None
+    try:
+        summary = run_sweep(args.controller, args.out, samples=args.samples, seed=args.seed, gains=gains,
+                            config=cfg, params=p, progress=not args.no_progress, sign=args.sign)
+    except KeyboardInterrupt:
+        done = len(list(pathlib.Path(args.out, "chunks").glob("part-*.parquet")))
+        print(f"biglide sweep: interrupted; {done} finished chunk(s) kept in {args.out}/chunks; "
+              "rerun the same command to resume", file=sys.stderr)
+        return 130
+    print(f"wrote {args.out}/results.parquet ({summary['rollouts']} rollouts), summary.json, "
+          f"criteria.png, failure_map.png; failure rate {summary['failure_rate']:.3f}; "
+          f"marginal throughput {summary['marginal_rollouts_per_s']:.0f} rollouts/s this run")
+    if args.json:
+        print(json.dumps(_clean(summary)))
+    return 0
+
+
 # --------------------------------------------------------------------------- parser
 def build_parser():
     from ._closedloop import SOLVERS, STARTS
@@ -312,6 +387,47 @@ def build_parser():
     sp.add_argument("--plot", metavar="FILE.png", help="figure: x-y response, error and both forces")
     sp.add_argument("--save", metavar="FILE", help="time series (.csv, .parquet or .npz)")
     sp.set_defaults(func=cmd_simulate)
+
+    sp = sub.add_parser(
+        "eval", parents=[common], help="evaluate a table of gain sets over trajectories x payloads",
+        description="Evaluate every row of a gain table (CSV or Parquet; one column per gain key, "
+                    "'k' for both axes or 'k_x', 'k_y' per axis) on every trajectory and payload in "
+                    "batched, chunked, vmapped calls. The whole file is validated first.",
+        epilog="example: biglide eval --controller smc-bs --gains gains.csv --out results.csv",
+    )
+    sp.add_argument("--controller", required=True, choices=list(CONTROLLERS), metavar="NAME",
+                    help=f"one of {', '.join(CONTROLLERS)}")
+    sp.add_argument("--gains", required=True, metavar="FILE", help="gain table, .csv or .parquet")
+    sp.add_argument("--trajectories", default="T1,T2,T3,T4", help="comma list (default T1,T2,T3,T4)")
+    sp.add_argument("--dm", default="0,0.816", help="comma list of payloads in kg (default 0,0.816)")
+    sp.add_argument("--plant", default="elastic", choices=list(PLANTS))
+    sp.add_argument("--measure", default="link", choices=list(MEASUREMENTS))
+    sp.add_argument("--sign", default="tanh", choices=list(SIGN_MODES))
+    sp.add_argument("--chunk", type=int, default=256, help="rollouts per vmapped call (default 256)")
+    sp.add_argument("--skip-invalid", action="store_true", help="evaluate the valid rows, mark the others")
+    sp.add_argument("--no-progress", action="store_true")
+    sp.add_argument("--out", required=True, metavar="FILE", help="results, .csv or .parquet")
+    sp.set_defaults(func=cmd_eval)
+
+    sp = sub.add_parser(
+        "sweep", parents=[common], help="Monte Carlo robustness sweep over perturbed plants",
+        description="Sample N perturbed plants (masses +-10%%, payload in [0, 0.816] kg, k_t +-20%%, "
+                    "friction and damping +-30%%; see --config) and run the controller on each across "
+                    "T1-T4. Deterministic given --seed; Ctrl-C keeps the finished chunks and rerunning "
+                    "the same command resumes.",
+        epilog="example: biglide sweep --controller smc-bs --samples 2000 --seed 1 --out results/sweep",
+    )
+    sp.add_argument("--controller", required=True, choices=list(CONTROLLERS), metavar="NAME")
+    sp.add_argument("--gains", metavar="JSON", help="gain overrides, JSON object or .json file")
+    sp.add_argument("--samples", type=int, required=True, metavar="N")
+    sp.add_argument("--seed", type=int, default=0, metavar="S")
+    sp.add_argument("--config", metavar="FILE", help="TOML/JSON overrides of the perturbation config")
+    sp.add_argument("--chunk", type=int, help="samples per chunk file (default 256)")
+    sp.add_argument("--sign", default="tanh", choices=list(SIGN_MODES))
+    sp.add_argument("--no-progress", action="store_true")
+    sp.add_argument("--json", action="store_true", help="last stdout line: the summary as JSON")
+    sp.add_argument("--out", required=True, metavar="DIR")
+    sp.set_defaults(func=cmd_sweep)
 
     sp = sub.add_parser(
         "reproduce", parents=[common], help="the paper's comparison, with figures and a report",

@@ -45,6 +45,10 @@ class AbstractPlant(eqx.Module):
     def measure(self, state) -> Measurement:
         """What the controllers see (MODEL.md's measurement option)."""
 
+    def measure_at(self, t, state) -> Measurement:
+        """The measurement at time ``t``; plants with a time-varying sensor model override it."""
+        return self.measure(state)
+
     @abc.abstractmethod
     def end_effector(self, state):
         """The true end-effector pose P (the criteria always use it)."""
@@ -74,3 +78,4 @@ class AbstractPlant(eqx.Module):
 
 
 FLAG_NONFINITE = 8
+

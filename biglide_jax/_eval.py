@@ -1,0 +1,207 @@
+"""Batch evaluation of many gain sets over scenarios (trajectories x payloads).
+
+A gain table has one row per gain set and one column per gain key of the controller
+(the ``--gains`` keys of ``biglide simulate``): ``k`` applies to both axes, ``k_x`` and
+``k_y`` to one axis each. The whole table is validated before anything runs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import pathlib
+import time
+
+import numpy as np
+
+from ._batch import run_stacked
+from ._closedloop import SolverConfig, failure_reason
+from ._controllers import controller_class, make_controller
+from ._errors import GainError
+from ._params import Params, paper_params
+from ._simulate import make_plant
+from ._trajectories import paper_trajectory
+
+AXES = ("x", "y")
+
+
+@dataclasses.dataclass
+class GainTable:
+    """Validated gain rows: ``values[key]`` is an array [rows, 2]; ``valid`` marks usable rows."""
+
+    keys: tuple
+    values: dict
+    valid: np.ndarray
+    problems: dict  # row index -> message
+
+    @property
+    def n_rows(self) -> int:
+        return len(self.valid)
+
+
+def gain_columns(keys) -> list[str]:
+    return [f"{k}_{a}" for k in keys for a in AXES]
+
+
+def read_table(path) -> "pandas.DataFrame":  # noqa: F821
+    import pandas as pd
+
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise GainError(f"gains file {str(path)!r} does not exist")
+    try:
+        if path.suffix.lower() == ".parquet":
+            return pd.read_parquet(path)
+        if path.suffix.lower() == ".csv":
+            return pd.read_csv(path, dtype=str, keep_default_na=False)
+    except Exception as err:  # pandas raises many types for malformed files
+        raise GainError(f"gains file {str(path)!r} is malformed: {err}") from None
+    raise GainError(f"gains file {str(path)!r}: unknown format {path.suffix!r}; allowed: .csv, .parquet")
+
+
+def parse_gain_table(frame, controller: str, *, skip_invalid: bool = False, source: str = "gains file",
+                     header_lines: int = 1) -> GainTable:
+    """Validate a table of gain rows for ``controller`` (see the module docstring).
+
+    Refuses (``GainError``) a missing or unknown column, or, unless ``skip_invalid``, any
+    negative, NaN or non-numeric value, naming the 1-based data row, the file line and the
+    column (``row 2 (line 3), column k_x``). With ``skip_invalid`` bad rows are kept out
+    and reported in ``problems``.
+    """
+    keys = controller_class(controller).gains_type.KEYS
+    cols = [str(c) for c in frame.columns]
+    allowed = set(keys) | set(gain_columns(keys))
+    unknown = [c for c in cols if c not in allowed and c != "gain_id"]
+    if unknown:
+        raise GainError(f"{source}: unknown column(s) {', '.join(unknown)} for {controller}; allowed: "
+                        f"{', '.join(keys)} (both axes) or {', '.join(gain_columns(keys))} (per axis)")
+    for k in keys:
+        both, per = k in cols, [f"{k}_{a}" in cols for a in AXES]
+        if both and any(per):
+            raise GainError(f"{source}: column {k} and {k}_x/{k}_y both given; use one form")
+        if not both and not all(per):
+            missing = k if not any(per) else [f"{k}_{a}" for a, p in zip(AXES, per) if not p][0]
+            raise GainError(f"{source}: missing column {missing} (gain keys of {controller}: {', '.join(keys)})")
+    n = len(frame)
+    values = {k: np.full((n, 2), np.nan) for k in keys}
+    valid = np.ones(n, dtype=bool)
+    problems = {}
+    for i in range(n):
+        for k in keys:
+            for j, a in enumerate(AXES):
+                col = k if k in cols else f"{k}_{a}"
+                raw = frame[col].iloc[i]
+                msg = _bad_value(raw, k)
+                if msg is None:
+                    values[k][i, j] = float(raw)
+                    continue
+                text = f"{source}: row {i + 1} (line {i + 1 + header_lines}), column {col}: value {raw!r} {msg}"
+                if not skip_invalid:
+                    raise GainError(text + " (use --skip-invalid to evaluate the other rows)")
+                valid[i] = False
+                problems.setdefault(i, text)
+    return GainTable(tuple(keys), values, valid, problems)
+
+
+def _bad_value(raw, key):
+    if isinstance(raw, bool):
+        return "is not a number"
+    try:
+        v = float(raw)
+    except (TypeError, ValueError):
+        return "is not a number"
+    if not math.isfinite(v):
+        return "must be finite"
+    if v < 0:
+        return "must be >= 0"
+    if key == "eps" and v <= 0:
+        return "must be > 0 (it divides S)"
+    return None
+
+
+def evaluate(controller: str, table: GainTable, *, trajectories=("T1", "T2", "T3", "T4"),
+             dms=(0.0, 0.816), params: Params | None = None, plant: str = "elastic",
+             measurement: str = "link", sign: str = "tanh", start: str = "equilibrium",
+             solver: SolverConfig = SolverConfig(), chunk: int = 256, progress=None) -> dict:
+    """Every valid gain row x trajectory x payload in chunked, sharded, vmapped calls.
+
+    Returns ``dict(rows=[...], seconds=..., marginal_rollouts_per_s=...)``; one row per
+    (gain row, trajectory, dm) in that order, skipped rows marked ``skipped``.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    params = paper_params() if params is None else params
+    ctrl = make_controller(controller, params, sign)
+    gtype = ctrl.gains_type
+    trajs = [paper_trajectory(t) for t in trajectories]
+    rows_idx = np.flatnonzero(table.valid)
+    members = [(i, t, d) for i in rows_idx for t in range(len(trajs)) for d in range(len(dms))]
+    n = len(members)
+    gi = np.array([m[0] for m in members], dtype=int)
+    ti = np.array([m[1] for m in members], dtype=int)
+    di = np.array([m[2] for m in members], dtype=int)
+
+    gains = gtype(**{k: jnp.asarray(table.values[k][gi]) for k in gtype.KEYS})
+    stacked_traj = jax.tree.map(lambda *xs: jnp.stack(xs), *trajs)
+    traj_b = jax.tree.map(lambda x: x[ti], stacked_traj)
+    base = make_plant(params, plant, 0.0, measurement=measurement)
+    plants = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), base)
+    plants = _with_dm(plants, np.asarray(dms, dtype=float)[di])
+
+    t0 = time.perf_counter()
+    timer = _Timer(progress)
+    out = run_stacked(plants, ctrl, gains, traj_b, chunk=chunk, start=start, solver=solver,
+                      progress=timer) if n else None
+    seconds = time.perf_counter() - t0
+
+    result_rows = []
+    by_member = {m: j for j, m in enumerate(members)}
+    for i in range(table.n_rows):
+        for t, tname in enumerate(trajectories):
+            for d, dm in enumerate(dms):
+                row = dict(gain_id=i, trajectory=tname, dm=float(dm))
+                for k in gtype.KEYS:
+                    for j, a in enumerate(AXES):
+                        row[f"{k}_{a}"] = float(table.values[k][i, j])
+                if not table.valid[i]:
+                    row.update(iae_x=math.nan, iae_y=math.nan, isv_1=math.nan, isv_2=math.nan,
+                               stable=False, failure="skipped")
+                else:
+                    j = by_member[(i, t, d)]
+                    code = int(out["failure"][j])
+                    ok = code == 0
+                    val = lambda v: float(v) if ok else math.inf
+                    row.update(iae_x=val(out["iae"][j, 0]), iae_y=val(out["iae"][j, 1]),
+                               isv_1=val(out["isv"][j, 0]), isv_2=val(out["isv"][j, 1]),
+                               stable=ok, failure=failure_reason(code))
+                result_rows.append(row)
+    return dict(rows=result_rows, seconds=seconds, rollouts=n,
+                marginal_rollouts_per_s=timer.marginal_rate())
+
+
+def _with_dm(plants, dms):
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    return eqx.tree_at(lambda p: p.dm, plants, jnp.asarray(dms))
+
+
+class _Timer:
+    """Progress relay that also measures the marginal rate (chunks after the first)."""
+
+    def __init__(self, progress):
+        self.progress = progress
+        self.marks = []
+
+    def update(self, k):
+        self.marks.append((time.perf_counter(), k))
+        if self.progress is not None:
+            self.progress.update(k)
+
+    def marginal_rate(self):
+        if len(self.marks) < 2:
+            return math.nan
+        (t0, _), rest = self.marks[0], self.marks[1:]
+        dt = rest[-1][0] - t0
+        return sum(k for _, k in rest) / dt if dt > 0 else math.nan

@@ -1,0 +1,189 @@
+"""Batch evaluation and Monte Carlo sweeps: equal to single runs, validated, resumable."""
+
+import json
+import os
+import pathlib
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import biglide_jax as bj
+from biglide_jax._eval import evaluate, parse_gain_table, read_table
+from biglide_jax._sweep import load_config, run_sweep, sample_parameters
+
+P = bj.paper_params()
+
+
+def _gain_frame():
+    return pd.DataFrame({"k": [9.95, 7.0, 12.0], "beta": [9.95, 11.0, 6.0],
+                         "gamma_x": [40.0, 30.0, 50.0], "gamma_y": [40.0, 45.0, 35.0], "eps": [0.05, 0.08, 0.05]})
+
+
+def test_eval_equals_simulate():
+    table = parse_gain_table(_gain_frame(), "smc-bs")
+    # Payloads make the criteria meaningful (at dm = 0 the loop is exact and IAE is rounding noise).
+    res = evaluate("smc-bs", table, trajectories=("T1", "T4"), dms=(0.3, 0.6), plant="rigid", chunk=4)
+    rows = res["rows"]
+    assert len(rows) == 3 * 2 * 2
+    for row in rows:
+        g = {"k": row["k_x"], "beta": row["beta_x"], "gamma": [row["gamma_x"], row["gamma_y"]],
+             "eps": row["eps_x"]}
+        single = bj.simulate("smc-bs", row["trajectory"], plant="rigid", dm=row["dm"], gains=g)
+        assert single.stable == row["stable"]
+        if row["stable"]:
+            np.testing.assert_allclose([row["iae_x"], row["iae_y"], row["isv_1"], row["isv_2"]],
+                                       np.concatenate([single.iae, single.isv]), rtol=1e-9, atol=1e-13)
+
+
+def test_eval_refuses_bad_rows_by_row_and_line(tmp_path):
+    frame = _gain_frame()
+    frame.loc[1, "beta"] = -2.0
+    path = tmp_path / "g.csv"
+    frame.to_csv(path, index=False)
+    with pytest.raises(bj.GainError, match=r"row 2 \(line 3\), column beta.*>= 0"):
+        parse_gain_table(read_table(path), "smc-bs")
+    frame.loc[1, "beta"] = float("nan")
+    frame.to_csv(path, index=False)
+    with pytest.raises(bj.GainError, match=r"row 2 \(line 3\), column beta.*finite|row 2 \(line 3\), column beta.*number"):
+        parse_gain_table(read_table(path), "smc-bs")
+    table = parse_gain_table(read_table(path), "smc-bs", skip_invalid=True)
+    assert table.valid.tolist() == [True, False, True] and 1 in table.problems
+
+
+@pytest.mark.parametrize("drop,extra,pattern", [
+    ("eps", None, "missing column eps"),
+    (None, "zeta", "unknown column"),
+    ("gamma_y", None, "missing column gamma_y"),
+])
+def test_eval_refuses_bad_columns(drop, extra, pattern):
+    frame = _gain_frame()
+    if drop:
+        frame = frame.drop(columns=[drop])
+    if extra:
+        frame[extra] = 1.0
+    with pytest.raises(bj.GainError, match=pattern):
+        parse_gain_table(frame, "smc-bs")
+
+
+def test_cli_eval_exit_codes(tmp_path):
+    from biglide_jax.cli import main
+
+    good = tmp_path / "g.csv"
+    _gain_frame().to_csv(good, index=False)
+    out = tmp_path / "r.csv"
+    assert main(["eval", "--controller", "smc-bs", "--gains", str(good), "--plant", "rigid",
+                 "--trajectories", "T2", "--dm", "0", "--no-progress", "--out", str(out)]) == 0
+    frame = pd.read_csv(out)
+    assert list(frame.columns[:3]) == ["gain_id", "trajectory", "dm"] and len(frame) == 3
+    assert {"iae_x", "iae_y", "isv_1", "isv_2", "stable", "failure", "k_x", "k_y"} <= set(frame.columns)
+    bad = tmp_path / "b.csv"
+    frame = _gain_frame().astype(object)
+    frame.loc[2, "k"] = "abc"
+    frame.to_csv(bad, index=False)
+    assert main(["eval", "--controller", "smc-bs", "--gains", str(bad), "--out", str(out)]) == 2
+
+
+def test_sweep_seed_determinism_across_chunk_sizes(tmp_path):
+    cfg = dict(plant="rigid", trajectories=["T2", "T3"])
+    a = run_sweep("ctc", tmp_path / "a", samples=7, seed=5, config={**cfg, "chunk": 3}, progress=False)
+    b = run_sweep("ctc", tmp_path / "b", samples=7, seed=5, config={**cfg, "chunk": 7}, progress=False)
+    ra = pd.read_parquet(tmp_path / "a" / "results.parquet")
+    rb = pd.read_parquet(tmp_path / "b" / "results.parquet")
+    pd.testing.assert_frame_equal(ra, rb, check_exact=True)
+    assert a["failure_rate"] == b["failure_rate"]
+    c = run_sweep("ctc", tmp_path / "c", samples=7, seed=6, config={**cfg, "chunk": 3}, progress=False)
+    rc = pd.read_parquet(tmp_path / "c" / "results.parquet")
+    assert not np.allclose(rc["dm"], ra["dm"])
+    del c
+    # Sampled values follow the documented ranges.
+    assert ra["dm"].between(0, 0.816).all()
+    assert ra["k_t"].between(0.8 * float(P.k_t), 1.2 * float(P.k_t)).all()
+    assert np.allclose(ra["Gfc"] / ra["Gfs"], float(P.Gfc) / float(P.Gfs))
+
+
+def test_sweep_resume_equals_uninterrupted(tmp_path):
+    cfg = dict(plant="rigid", trajectories=["T1", "T4"], chunk=2)
+    run_sweep("smc", tmp_path / "full", samples=6, seed=2, config=cfg, progress=False)
+    full = (tmp_path / "full" / "results.parquet").read_bytes()
+    part = tmp_path / "part"
+    run_sweep("smc", part, samples=6, seed=2, config=cfg, progress=False)
+    # An interruption loses at most the chunk in progress: remove the last two and resume.
+    for f in sorted((part / "chunks").glob("part-*.parquet"))[1:]:
+        f.unlink()
+    (part / "results.parquet").unlink()
+    run_sweep("smc", part, samples=6, seed=2, config=cfg, progress=False)
+    assert (part / "results.parquet").read_bytes() == full
+
+
+def test_sweep_refuses_changed_command(tmp_path):
+    cfg = dict(plant="rigid", trajectories=["T2"], chunk=2)
+    run_sweep("smc", tmp_path / "s", samples=2, seed=1, config=cfg, progress=False)
+    with pytest.raises(bj.ConfigError, match="seed"):
+        run_sweep("smc", tmp_path / "s", samples=2, seed=9, config=cfg, progress=False)
+    with pytest.raises(bj.ConfigError, match="stiffness"):
+        run_sweep("smc", tmp_path / "s", samples=2, seed=1, config={**cfg, "stiffness": 0.1}, progress=False)
+
+
+def test_sweep_config_validation(tmp_path):
+    with pytest.raises(bj.ConfigError, match="unknown key"):
+        load_config(None, {"mass": 0.1})
+    with pytest.raises(bj.ConfigError, match="payload"):
+        load_config(None, {"payload": [0.5, 0.1]})
+    with pytest.raises(bj.ConfigError, match="masses"):
+        load_config(None, {"masses": 1.5})
+    f = tmp_path / "c.toml"
+    f.write_text("stiffness = 0.05\ntrajectories = ['T2']\n")
+    assert load_config(f)["stiffness"] == 0.05
+
+
+def test_sample_parameters_independent_of_range():
+    cfg = load_config()
+    whole = sample_parameters(P, cfg, 11, 0, 10)
+    tail = sample_parameters(P, cfg, 11, 4, 10)
+    for k in whole:
+        np.testing.assert_array_equal(whole[k][4:], tail[k])
+
+
+def test_sensor_quantization_and_noise_are_deterministic():
+    plant = bj.make_plant(P, "rigid", 0.0)
+    import jax
+
+    sensed = bj.SensedPlant(plant, quantum=1e-3, noise=0.0)
+    m = sensed.measure(np.array([0.01234, 0.04567, 0.0, 0.0]))
+    np.testing.assert_allclose(m.P, [0.012, 0.046], atol=1e-15)
+    noisy = bj.SensedPlant(plant, noise=1e-4, key=jax.random.PRNGKey(3))
+    a = noisy.measure_at(0.01, np.array([0.0, 0.04, 0.0, 0.0]))
+    b = noisy.measure_at(0.0105, np.array([0.0, 0.04, 0.0, 0.0]))
+    c = noisy.measure_at(0.0115, np.array([0.0, 0.04, 0.0, 0.0]))
+    np.testing.assert_array_equal(a.P, b.P)  # held over 1 ms
+    assert not np.allclose(a.P, c.P)
+
+
+SHARD_SCRIPT = textwrap.dedent("""
+    import json, sys
+    import numpy as np, pandas as pd
+    import jax
+    import biglide_jax as bj
+    from biglide_jax._eval import evaluate, parse_gain_table
+    frame = pd.DataFrame({"kp": [300.0, 200.0, 450.0], "kd": [30.0, 20.0, 40.0], "ki": [1000.0, 400.0, 2000.0]})
+    res = evaluate("ctc", parse_gain_table(frame, "ctc"), trajectories=("T1", "T3"), dms=(0.0, 0.4),
+                   plant="rigid", chunk=8)
+    print(json.dumps({"devices": len(jax.devices()), "rows": res["rows"]}))
+""")
+
+
+def _run_devices(n):
+    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}")
+    out = subprocess.run([sys.executable, "-c", SHARD_SCRIPT], env=env, capture_output=True, text=True,
+                         timeout=600, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_sharded_equals_unsharded():
+    one, four = _run_devices(1), _run_devices(4)
+    assert one["devices"] == 1 and four["devices"] == 4
+    assert one["rows"] == four["rows"]
