@@ -32,5 +32,8 @@ from ._closedloop import (
     FAILURE_REASONS, FAILURE_TEXT, Rollout, SolverConfig, equilibrium_state, failure_reason,
     initial_state, linearised_eigenvalues, rollout,
 )
-from ._batch import criteria_rows, run_batch, stack, vmapped_rollout
+from ._batch import criteria_rows, run_batch, run_stacked, stack, vmapped_rollout
 from ._simulate import PLANTS, SimResult, make_gains, make_plant, make_trajectory, simulate
+from ._eval import GainTable, evaluate, parse_gain_table, read_table as read_gain_table
+from ._sweep import DEFAULT_CONFIG as SWEEP_DEFAULTS, load_config as load_sweep_config, run_sweep
+from ._reproduce import reproduce

@@ -1,11 +1,14 @@
 """Batched rollouts: one jitted, vmapped, sharded call over plants x gains x trajectories.
 
-Members are stacked into pytrees with a leading batch axis and run in fixed-size chunks
-(the last padded with copies of its first member), so one compilation serves every
-batch of a given (plant kind, controller, options) and memory stays bounded by the chunk
-size. Each chunk is sharded over all ``jax.devices()`` along a 1-D mesh of the batch
-axis; every member's computation is elementwise, so the results do not depend on the
-number of devices, the chunk size or the other members.
+Members are stacked into pytrees with a leading batch axis and run in calls of a fixed
+number of members per device (the last padded with copies of its first member), so one
+compilation serves every batch of a given (plant kind, controller, options) and memory
+stays bounded. The batch is split along a 1-D mesh over all ``jax.devices()``: each
+device gets its own shard of ``lanes`` members and runs the same single-device program,
+dispatched asynchronously so that the devices work together. (An SPMD-partitioned
+``jit`` over a ``NamedSharding`` compiles a different program for each device count; its
+rounding differs, and lightly damped loops amplify that to 1e-4 in the criteria. With
+one program per shard, results are the same on any number of devices, bit for bit.)
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from jax.sharding import Mesh
 
 from ._closedloop import Rollout, SolverConfig, failure_reason, rollout
 
@@ -44,16 +47,9 @@ def vmapped_rollout(plants, controller, gains, trajectories, *, start="equilibri
     return jax.vmap(one)(plants, gains, trajectories)
 
 
-def _mesh():
-    devices = jax.devices()
-    return Mesh(np.array(devices), ("batch",)) if len(devices) > 1 else None
-
-
-def _shard(tree, mesh):
-    if mesh is None:
-        return tree
-    sharding = NamedSharding(mesh, PartitionSpec("batch"))
-    return jax.tree.map(lambda x: jax.device_put(x, sharding), tree)
+def batch_mesh() -> Mesh:
+    """The 1-D mesh over all devices along which batches are split."""
+    return Mesh(np.array(jax.devices()), ("batch",))
 
 
 def _chunk_of(tree, lo, hi, size):
@@ -68,13 +64,20 @@ def _chunk_of(tree, lo, hi, size):
     return jax.tree.map(take, tree)
 
 
-def run_stacked(plants, controller, gains, trajectories, *, chunk: int = 256,
-                start: str = "equilibrium", sample_rate=None, solver: SolverConfig = SolverConfig(),
-                n_save: int = 0, progress=None, fixed_chunk: bool = False) -> dict:
-    """Run already stacked members (every leaf has the same leading length) in chunks.
+LANES = 64  # members per device per call
 
-    A batch smaller than ``chunk`` runs as one smaller chunk unless ``fixed_chunk``, which
-    pads it to ``chunk`` so that batches of any size share one compilation.
+
+def run_stacked(plants, controller, gains, trajectories, *, lanes: int = LANES,
+                start: str = "equilibrium", sample_rate=None, solver: SolverConfig = SolverConfig(),
+                n_save: int = 0, progress=None) -> dict:
+    """Run already stacked members (every leaf has the same leading length).
+
+    Every call is ``lanes`` members per device, the last padded: XLA's CPU code for a
+    vmapped solve rounds differently for different batch shapes, and lightly damped
+    closed loops amplify that to 1e-4 in the criteria, so a fixed shape per device is
+    what makes a member's result independent of the batch it is in, of the chunking and
+    of the number of devices (64 lanes also measured fastest on this CPU: 700 rollouts/s
+    against 480 for 16 and 560 for 256).
 
     Returns numpy arrays keyed ``iae``, ``isv``, ``failure``, ``t_end`` (and the time
     series ``ts``, ``P``, ``P_ref``, ``force`` when ``n_save`` > 0).
@@ -82,31 +85,41 @@ def run_stacked(plants, controller, gains, trajectories, *, chunk: int = 256,
     n = batch_size(plants)
     if batch_size(gains) != n or batch_size(trajectories) != n:
         raise ValueError("plants, gains and trajectories must have one entry per member")
-    mesh = _mesh()
-    n_dev = 1 if mesh is None else mesh.size
-    size = chunk if fixed_chunk else min(chunk, max(n, 1))
-    chunk = max(n_dev, -(-size // n_dev) * n_dev)
+    devices = list(batch_mesh().devices.flat)
+    size = lanes * len(devices)
     keys = METRIC_KEYS + (SERIES_KEYS if n_save > 0 else ())
     parts = {k: [] for k in keys}
-    for lo in range(0, n, chunk):
-        hi = min(lo + chunk, n)
-        args = [_shard(_chunk_of(t, lo, hi, chunk), mesh) for t in (plants, gains, trajectories)]
-        out = vmapped_rollout(args[0], controller, args[1], args[2], start=start,
-                              sample_rate=sample_rate, solver=solver, n_save=n_save)
-        for k in keys:
-            parts[k].append(np.asarray(getattr(out, k))[: hi - lo])
-        if progress is not None:
-            progress.update(hi - lo)
+    local_ctrl = {d: jax.device_put(controller, d) for d in devices}
+    for lo in range(0, n, size):
+        pending = []
+        for j, dev in enumerate(devices):
+            a, b = lo + j * lanes, min(lo + (j + 1) * lanes, n)
+            if a >= b:
+                break
+            # One shard per device, dispatched asynchronously: the devices run together.
+            args = [jax.device_put(_chunk_of(t, a, b, lanes), dev) for t in (plants, gains, trajectories)]
+            pending.append((b - a, vmapped_rollout(args[0], local_ctrl[dev], args[1], args[2],
+                                                   start=start, sample_rate=sample_rate,
+                                                   solver=solver, n_save=n_save)))
+        for m, out in pending:
+            for k in keys:
+                parts[k].append(np.asarray(getattr(out, k))[:m])
+            if progress is not None:
+                progress.update(m)
     return {k: np.concatenate(v) for k, v in parts.items()}
 
 
 def run_batch(plants: Sequence, controller, gains: Sequence, trajectories: Sequence, *,
-              chunk: int = 8, **kwargs) -> dict:
-    """Run ``len(plants)`` members (plants[i], gains[i], trajectories[i]); see :func:`run_stacked`."""
+              chunk: int | None = None, **kwargs) -> dict:
+    """Run ``len(plants)`` members (plants[i], gains[i], trajectories[i]); see :func:`run_stacked`.
+
+    ``chunk`` is the older name of ``lanes``.
+    """
+    if chunk is not None:
+        kwargs.setdefault("lanes", chunk)
     if not (len(gains) == len(trajectories) == len(plants)):
         raise ValueError("plants, gains and trajectories must have one entry per member")
-    return run_stacked(stack(plants), controller, stack(gains), stack(trajectories),
-                       chunk=chunk, **kwargs)
+    return run_stacked(stack(plants), controller, stack(gains), stack(trajectories), **kwargs)
 
 
 def criteria_rows(result: dict) -> list[dict]:

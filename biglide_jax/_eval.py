@@ -122,7 +122,7 @@ def _bad_value(raw, key):
 def evaluate(controller: str, table: GainTable, *, trajectories=("T1", "T2", "T3", "T4"),
              dms=(0.0, 0.816), params: Params | None = None, plant: str = "elastic",
              measurement: str = "link", sign: str = "tanh", start: str = "equilibrium",
-             solver: SolverConfig = SolverConfig(), chunk: int = 256, progress=None) -> dict:
+             solver: SolverConfig = SolverConfig(), lanes: int = 64, progress=None) -> dict:
     """Every valid gain row x trajectory x payload in chunked, sharded, vmapped calls.
 
     Returns ``dict(rows=[...], seconds=..., marginal_rollouts_per_s=...)``; one row per
@@ -151,7 +151,7 @@ def evaluate(controller: str, table: GainTable, *, trajectories=("T1", "T2", "T3
 
     t0 = time.perf_counter()
     timer = _Timer(progress)
-    out = run_stacked(plants, ctrl, gains, traj_b, chunk=chunk, start=start, solver=solver,
+    out = run_stacked(plants, ctrl, gains, traj_b, lanes=lanes, start=start, solver=solver,
                       progress=timer) if n else None
     seconds = time.perf_counter() - t0
 

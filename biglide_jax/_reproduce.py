@@ -34,7 +34,6 @@ from ._simulate import make_plant
 from ._trajectories import PAPER_TRAJECTORIES, paper_trajectory
 
 METRIC_COLUMNS = ["controller", "trajectory", "dm", "iae_x", "iae_y", "isv_1", "isv_2", "stable", "failure"]
-CHUNK = 8
 N_SAVE = 201
 ZETAS = (0.1, 0.3, 0.6)
 MEASUREMENTS = ("link", "motor")
@@ -56,8 +55,7 @@ def study(params, kind, controllers, trajectories, dms, *, measurement="link", g
         trajs = [paper_trajectory(t) for t, _ in members]
         plants = [make_plant(params, kind, dm, measurement=measurement) for _, dm in members]
         g = [gains[name] if gains else ctrl.default_gains(omega, tr.start) for tr in trajs]
-        out = run_batch(plants, ctrl, g, trajs, chunk=CHUNK, n_save=N_SAVE, progress=progress,
-                        solver=solver)
+        out = run_batch(plants, ctrl, g, trajs, n_save=N_SAVE, progress=progress, solver=solver)
         for i, ((t, dm), row) in enumerate(zip(members, criteria_rows(out))):
             rows.append(dict(controller=name, trajectory=t, dm=dm, **row))
             series[(name, t, dm)] = dict(ts=out["ts"][i], P=out["P"][i], P_ref=out["P_ref"][i],
@@ -80,8 +78,7 @@ def payload_capacity(params, kind, name, *, dm_max, iters=6, measurement="link",
 
     def stable(dms):
         plants = [make_plant(params, kind, d, measurement=measurement) for d in dms]
-        out = run_batch(plants, ctrl, gains + gains, trajs + trajs, chunk=CHUNK, n_save=N_SAVE,
-                        progress=progress)
+        out = run_batch(plants, ctrl, gains + gains, trajs + trajs, n_save=N_SAVE, progress=progress)
         return out["failure"] == 0
 
     ends = stable([0.0] * 4 + [dm_max] * 4)

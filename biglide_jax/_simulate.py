@@ -9,10 +9,10 @@ from __future__ import annotations
 import dataclasses
 from typing import Mapping
 
-import equinox as eqx
 import numpy as np
 
-from ._closedloop import FAILURE_TEXT, STARTS, SolverConfig, failure_reason, rollout
+from ._batch import run_batch
+from ._closedloop import FAILURE_TEXT, STARTS, SolverConfig, failure_reason
 from ._controllers import DEFAULT_OMEGA, check_omega, make_controller
 from ._errors import ConfigError, GainError, ParameterError
 from ._kinematics import check_pose
@@ -105,9 +105,6 @@ class SimResult:
         return out
 
 
-_rollout_jit = eqx.filter_jit(rollout)
-
-
 def simulate(controller: str = "smc-bs", trajectory: str | AbstractTrajectory = "T1", *,
              params: Params | None = None, plant: str = "elastic", dm: float = 0.0,
              measurement: str = "link", friction: str = "smooth", omega: float = DEFAULT_OMEGA,
@@ -129,14 +126,15 @@ def simulate(controller: str = "smc-bs", trajectory: str | AbstractTrajectory = 
     # The controllers use the nominal model: the same parameters, no payload.
     ctrl = make_controller(controller, params, sign)
     g = make_gains(ctrl, traj.start, omega=omega, overrides=gains, allow_fast=allow_fast)
-    r = _rollout_jit(pl, ctrl, g, traj, start=start, sample_rate=sample_rate, solver=solver,
-                     n_save=n_save)
-    code = int(r.failure)
+    # Through the batched path, so a single run equals the same member of any batch
+    # (biglide eval) to the last bit; see run_stacked.
+    r = run_batch([pl], ctrl, [g], [traj], start=start, sample_rate=sample_rate, solver=solver,
+                  n_save=n_save)
+    code = int(r["failure"][0])
     series = {}
     if n_save > 0:
-        series = dict(ts=np.asarray(r.ts), P=np.asarray(r.P), P_ref=np.asarray(r.P_ref),
-                      force=np.asarray(r.force))
-    return SimResult(controller=controller, iae=np.asarray(r.iae), isv=np.asarray(r.isv),
-                     stable=code == 0, failure=failure_reason(code), t_end=float(r.t_end),
+        series = {k: r[k][0] for k in ("ts", "P", "P_ref", "force")}
+    return SimResult(controller=controller, iae=r["iae"][0], isv=r["isv"][0],
+                     stable=code == 0, failure=failure_reason(code), t_end=float(r["t_end"][0]),
                      gains=g.as_dict(), poles=ctrl.poles(g, traj.start), **series)
 

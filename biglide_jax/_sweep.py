@@ -213,7 +213,7 @@ def run_sweep(controller: str, out_dir, *, samples: int, seed: int = 0, gains: d
                                                         cfg["noise_rate"], k))(plants, keys)
         traj_b = jax.tree.map(lambda x: x[tidx], stacked_traj)
         gain_b = jax.tree.map(lambda x: x[tidx], stacked_gain)
-        res = run_stacked(plants, ctrl, gain_b, traj_b, chunk=chunk * nt, fixed_chunk=True)
+        res = run_stacked(plants, ctrl, gain_b, traj_b)
         frame = {"sample": np.repeat(np.arange(lo, hi), nt),
                  "trajectory": np.array(cfg["trajectories"])[tidx]}
         for k in SAMPLED:

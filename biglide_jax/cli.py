@@ -275,7 +275,7 @@ def cmd_eval(args):
     n = int(table.valid.sum()) * len(trajs) * len(dms)
     bar = tqdm(total=n, desc=f"eval {args.controller}", unit="rollout", disable=args.no_progress)
     res = evaluate(args.controller, table, trajectories=trajs, dms=dms, params=p, plant=args.plant,
-                   measurement=args.measure, sign=args.sign, chunk=args.chunk, progress=bar)
+                   measurement=args.measure, sign=args.sign, lanes=args.lanes, progress=bar)
     bar.close()
     _write_table(res["rows"], args.out)
     stable = sum(r["stable"] for r in res["rows"])
@@ -403,7 +403,9 @@ def build_parser():
     sp.add_argument("--plant", default="elastic", choices=list(PLANTS))
     sp.add_argument("--measure", default="link", choices=list(MEASUREMENTS))
     sp.add_argument("--sign", default="tanh", choices=list(SIGN_MODES))
-    sp.add_argument("--chunk", type=int, default=256, help="rollouts per vmapped call (default 256)")
+    sp.add_argument("--lanes", type=int, default=64,
+                    help="rollouts per device per vmapped call (default 64; results are identical for "
+                         "any number of devices at the same --lanes)")
     sp.add_argument("--skip-invalid", action="store_true", help="evaluate the valid rows, mark the others")
     sp.add_argument("--no-progress", action="store_true")
     sp.add_argument("--out", required=True, metavar="FILE", help="results, .csv or .parquet")

@@ -23,20 +23,22 @@ def _gain_frame():
                          "gamma_x": [40.0, 30.0, 50.0], "gamma_y": [40.0, 45.0, 35.0], "eps": [0.05, 0.08, 0.05]})
 
 
-def test_eval_equals_simulate():
+@pytest.mark.parametrize("plant", ["rigid", "elastic"])
+def test_eval_equals_simulate(plant):
     table = parse_gain_table(_gain_frame(), "smc-bs")
     # Payloads make the criteria meaningful (at dm = 0 the loop is exact and IAE is rounding noise).
-    res = evaluate("smc-bs", table, trajectories=("T1", "T4"), dms=(0.3, 0.6), plant="rigid", chunk=4)
+    res = evaluate("smc-bs", table, trajectories=("T1", "T4"), dms=(0.3, 0.6), plant=plant, lanes=64)
     rows = res["rows"]
     assert len(rows) == 3 * 2 * 2
     for row in rows:
         g = {"k": row["k_x"], "beta": row["beta_x"], "gamma": [row["gamma_x"], row["gamma_y"]],
              "eps": row["eps_x"]}
-        single = bj.simulate("smc-bs", row["trajectory"], plant="rigid", dm=row["dm"], gains=g)
+        single = bj.simulate("smc-bs", row["trajectory"], plant=plant, dm=row["dm"], gains=g)
         assert single.stable == row["stable"]
         if row["stable"]:
-            np.testing.assert_allclose([row["iae_x"], row["iae_y"], row["isv_1"], row["isv_2"]],
-                                       np.concatenate([single.iae, single.isv]), rtol=1e-9, atol=1e-13)
+            # simulate runs through the same batched program: equal to the last bit.
+            assert [row["iae_x"], row["iae_y"], row["isv_1"], row["isv_2"]] == \
+                np.concatenate([single.iae, single.isv]).tolist()
 
 
 def test_eval_refuses_bad_rows_by_row_and_line(tmp_path):
@@ -169,9 +171,14 @@ SHARD_SCRIPT = textwrap.dedent("""
     import jax
     import biglide_jax as bj
     from biglide_jax._eval import evaluate, parse_gain_table
-    frame = pd.DataFrame({"kp": [300.0, 200.0, 450.0], "kd": [30.0, 20.0, 40.0], "ki": [1000.0, 400.0, 2000.0]})
-    res = evaluate("ctc", parse_gain_table(frame, "ctc"), trajectories=("T1", "T3"), dms=(0.0, 0.4),
-                   plant="rigid", chunk=8)
+    # The elastic plant at damping ratio 0.6: stable, lightly damped runs, where rounding
+    # differences between programs would show (they did, at 1e-4, with an SPMD jit).
+    p = bj.paper_params()
+    p = p.replace(zeta_t=0.6, b_t=bj.calibrate_damping(p, 0.6))
+    frame = pd.DataFrame({"kp": [300.0, 200.0, 450.0, 250.0, 350.0], "kd": [30.0, 20.0, 40.0, 25, 35],
+                          "ki": [1000.0, 400.0, 2000.0, 700.0, 1500.0]})
+    res = evaluate("ctc", parse_gain_table(frame, "ctc"), trajectories=("T1", "T2", "T3"),
+                   dms=(0.0, 0.4), params=p, lanes=4)
     print(json.dumps({"devices": len(jax.devices()), "rows": res["rows"]}))
 """)
 
