@@ -1,0 +1,122 @@
+"""The `biglide` command: interfaces other tools rely on, and clean errors on bad input."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+import biglide_jax as bj
+from biglide_jax.cli import main
+
+
+def _last_json(capsys):
+    out = capsys.readouterr().out.strip().splitlines()
+    return json.loads(out[-1])
+
+
+def test_params_json_has_every_model_name(capsys):
+    assert main(["params", "--json"]) == 0
+    data = _last_json(capsys)
+    for name in ("a", "m", "m1", "m2", "ms1", "ms2", "J1", "J2", "g", "m_a", "b", "k_t", "b_t",
+                 "Gfs", "Gfc", "vs", "v_eps"):
+        assert isinstance(data[name], float)
+    assert data["J1"] == pytest.approx(2.22643e-4)
+
+
+def test_params_table_marks_assumptions_with_units(capsys):
+    assert main(["params"]) == 0
+    out = capsys.readouterr().out
+    lines = {line.split()[0]: line for line in out.splitlines() if line and line.split()[0] in bj.PARAM_NAMES}
+    assert set(lines) == set(bj.PARAM_NAMES)
+    assert "assumption*" in lines["m_a"] and "N/m" in lines["k_t"] and "calibrated*" in lines["k_t"]
+    assert "paper " in lines["m1"] and "*" not in lines["m1"]
+
+
+def test_params_file_round_trip(tmp_path, capsys):
+    assert main(["params", "--json"]) == 0
+    data = _last_json(capsys)
+    data["m_a"] = 0.3
+    f = tmp_path / "p.json"
+    f.write_text(json.dumps(data))
+    assert main(["params", "--json", "--params", str(f)]) == 0
+    assert _last_json(capsys)["m_a"] == 0.3
+
+
+def test_modes_json_reports_calibrated_lower_mode(capsys):
+    assert main(["modes", "--json"]) == 0
+    data = _last_json(capsys)
+    assert abs(data["modes_rad_s"][0] - 29.0) <= 0.1
+    assert data["pose"] == [0.0, 0.04] and data["dm"] == 0.0 and data["k_t"] > 0
+
+
+def test_modes_map_prints_table(capsys, tmp_path):
+    assert main(["modes", "--map", "--map-plot", str(tmp_path / "m.png")]) == 0
+    out = capsys.readouterr().out
+    assert "lower elastic mode" in out and (tmp_path / "m.png").stat().st_size > 1000
+
+
+@pytest.mark.parametrize("argv,pattern", [
+    (["modes", "--pose", "0,0.08"], "outside the workspace"),
+    (["modes", "--dm", "-1"], "dm"),
+    (["simulate", "--trajectory", "T9"], "unknown trajectory"),
+    (["simulate", "--gains", '{"k": -1}'], "must be >= 0"),
+    (["simulate", "--gains", '{"kp": 1}'], "unknown gain key"),
+    (["simulate", "--gains", "{not json"], "not valid JSON"),
+    (["simulate", "--from=0,0.04", "--to=0,0.069"], "outside the workspace"),
+    (["simulate", "--omega", "20"], "omega_r/2"),
+    (["simulate", "--dm", "-0.2"], "payload"),
+])
+def test_bad_input_exits_2_with_message(argv, pattern, capsys):
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert pattern in err and "Traceback" not in err
+
+
+def test_bad_params_file(tmp_path, capsys):
+    f = tmp_path / "p.toml"
+    f.write_text("m_a = 0.9\n")
+    assert main(["params", "--params", str(f)]) == 2
+    assert "m_a" in capsys.readouterr().err
+
+
+def test_simulate_json_interface(capsys, tmp_path):
+    argv = ["simulate", "--plant", "rigid", "--controller", "ctc", "--from=-0.02,0.045", "--to=0.03,0.055",
+            "--move-time", "0.8", "--horizon", "1.5", "--dm", "0.3", "--json"]
+    assert main(argv + ["--plot", str(tmp_path / "f.png"), "--save", str(tmp_path / "s.csv")]) == 0
+    data = _last_json(capsys)
+    for k in ("iae_x", "iae_y", "isv_1", "isv_2"):
+        assert data[k] > 0
+    assert data["stable"] is True and data["failure"] == ""
+    assert (tmp_path / "f.png").stat().st_size > 1000
+    assert (tmp_path / "s.csv").read_text().startswith("t,x,y,x_ref,y_ref,Gamma_1,Gamma_2")
+
+
+def test_simulate_failure_reported_not_crashing(capsys):
+    argv = ["simulate", "--plant", "rigid", "--controller", "ctc", "--from=-0.02,0.045", "--to=0.03,0.055",
+            "--move-time", "0.8", "--horizon", "1.5", "--dm", "0.816", "--start", "rest", "--json"]
+    assert main(argv) == 0
+    data = _last_json(capsys)
+    assert data["stable"] is False and data["failure"] == "low_singularity"
+    assert data["iae_x"] is None and 0 < data["t_end"] < 1.5
+    assert all(v == v for v in data["until_failure"].values())  # no NaN
+
+
+def test_console_script_no_traceback():
+    out = subprocess.run([sys.executable, "-m", "biglide_jax.cli", "modes", "--pose", "0,0.08"],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 2
+    assert "outside the workspace" in out.stderr and "Traceback" not in out.stderr
+
+
+@pytest.mark.slow
+def test_reproduce_writes_everything(tmp_path, capsys):
+    assert main(["reproduce", "--out", str(tmp_path), "--no-progress", "--capacity-iters", "2"]) == 0
+    import csv
+
+    rows = list(csv.DictReader(open(tmp_path / "metrics.csv")))
+    assert len(rows) == 40
+    assert list(rows[0])[:9] == ["controller", "trajectory", "dm", "iae_x", "iae_y", "isv_1", "isv_2",
+                                 "stable", "failure"]
+    assert len(list(tmp_path.glob("*.png"))) >= 4
+    assert "## The paper's claims" in (tmp_path / "report.md").read_text()
