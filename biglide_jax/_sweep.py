@@ -290,7 +290,10 @@ def figures(results, out):
     axes[0].set(xlabel="log10 IAE x + y (m s)", ylabel="rollouts", title="IAE over stable samples")
     axes[1].set(xlabel="log10 ISV 1 + 2 (N^2 s)", title="ISV over stable samples")
     for ax in axes:
-        ax.legend(fontsize=7)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
+        else:
+            ax.text(0.5, 0.5, "no stable rollout", transform=ax.transAxes, ha="center")
         ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(out / "criteria.png", dpi=110)
