@@ -23,6 +23,8 @@ Everything is elementwise, so under ``vmap`` a failing member never changes the 
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import equinox as eqx
 import diffrax
 import jax
@@ -73,23 +75,31 @@ def failure_reason(code) -> str:
     return "+".join(name for bit, name in FAILURE_REASONS.items() if code & bit)
 
 
+_RK4_TABLEAU = diffrax.ButcherTableau(
+    c=np.array([0.5, 0.5, 1.0]),
+    b_sol=np.array([1 / 6, 1 / 3, 1 / 3, 1 / 6]),
+    b_error=np.zeros(4),
+    a_lower=(np.array([0.5]), np.array([0.0, 0.5]), np.array([0.0, 0.0, 1.0])),
+)
+
+
+def _linear_interpolation(*, t0, t1, y0, y1, k=None):
+    del k  # the stages of RK4 give no cheap dense output: interpolate linearly
+    return diffrax.LocalLinearInterpolation(t0=t0, t1=t1, y0=y0, y1=y1)
+
+
+class _RK4(diffrax.AbstractERK):
+    """Classic fourth-order Runge-Kutta (fixed step only)."""
+
+    tableau: ClassVar[diffrax.ButcherTableau] = _RK4_TABLEAU
+    interpolation_cls: ClassVar = staticmethod(_linear_interpolation)
+
+    def order(self, terms):
+        return 4
+
+
 def _rk4():
-    tableau = diffrax.ButcherTableau(
-        c=np.array([0.5, 0.5, 1.0]),
-        b_sol=np.array([1 / 6, 1 / 3, 1 / 3, 1 / 6]),
-        b_error=np.zeros(4),
-        a_lower=(np.array([0.5]), np.array([0.0, 0.5]), np.array([0.0, 0.0, 1.0])),
-    )
-
-    class RK4(diffrax.AbstractERK):
-        """Classic fourth-order Runge-Kutta (fixed step only)."""
-
-        def order(self, terms):
-            return 4
-
-    RK4.tableau = tableau
-    RK4.interpolation_cls = diffrax.LocalLinearInterpolation
-    return RK4()
+    return _RK4()
 
 
 class SolverConfig(eqx.Module):
@@ -202,8 +212,9 @@ def equilibrium_state(plant, controller, gains, P0, *, max_steps: int = 100):
     z = sol.value
     x = jnp.concatenate([z[:n], jnp.zeros(n)])
     res = residual(z, None)
-    ok = (sol.result == optx.RESULTS.successful) & jnp.all(jnp.isfinite(z))
-    ok = ok & (jnp.max(jnp.abs(res)) < 1e-6) & (plant.failure_flags(x) == 0)
+    # Judged by the residual, not by Newton's own stopping test: with a steep boundary
+    # layer (eps <= 3e-3) rounding keeps |f| above Newton's atol at a root it has found.
+    ok = jnp.all(jnp.isfinite(z)) & (jnp.max(jnp.abs(res)) < 1e-6) & (plant.failure_flags(x) == 0)
     flag = jnp.where(ok, 0, FLAG_NO_EQUILIBRIUM).astype(jnp.int32)
     # A failed solve still starts from a finite state, so the batch carries on cleanly.
     x = jnp.where(ok, x, plant.rest_state(P0))

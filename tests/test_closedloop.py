@@ -10,15 +10,21 @@ What is checked, and why each check can fail:
 * Gradients of the criteria with respect to every gain of every controller, by reverse
   mode (``jax.jacrev``, ``RecursiveCheckpointAdjoint``) and forward mode (``jax.jacfwd``,
   ``adjoint="forward"``), equal central finite differences; under ``jax.vmap`` over a
-  batch of gain sets they equal the unbatched ones, fixed-step and adaptive.
+  batch of gain sets they equal the unbatched ones, fixed-step and adaptive. (IAE
+  integrates |e|: its gradient is exact for the discrete solve, but as a quadrature of
+  sign(e) de/dgain it is only first-order accurate where e crosses zero, so comparisons
+  across different step sequences hold IAE to ~1e-3 and the smooth ISV to 1e-8.)
 * A diverging member of a batch changes nothing for the others; a failed rollout is
   flagged with a reason and a time and never produces NaN.
 * The ``tanh`` / ``sat`` switching tends to the exact sign as ``eps -> 0`` (sampled mode).
 
-Runtime is dominated by XLA compilation (each static solver configuration and each
-derivative is a separate compile); horizons are short and compiled functions are cached.
-The full gradient matrix (fixed-step vmapped gradients of every controller) is split so
-the default run stays short; the remaining members are marked ``slow``.
+Runtime is dominated by tracing and XLA compilation (each static solver configuration
+and each derivative is a separate compile; a reverse-mode gradient of a rollout takes
+~10 s of CPU); horizons are short and compiled functions are cached. The default run
+checks single-rollout gradients of every controller and vmapped adaptive gradients of
+one; the rest of the matrix (vmapped fixed-step gradients of every controller, adaptive
+ones of the others, forward-mode adaptive ones, the ``sat`` law) is marked ``slow``
+(``pytest -m slow``).
 """
 
 from __future__ import annotations
@@ -94,8 +100,9 @@ def test_ctc_tracking_error_is_not_trivially_zero_with_payload():
     traj = bj.paper_trajectory("T1", horizon=1.0)
     ctrl = bj.make_controller("ctc", PARAMS)
     gains = ctrl.default_gains(10.0, traj.start)
-    r0 = ROLLOUT(bj.RigidPlant(PARAMS, 0.0), ctrl, gains, traj)
-    r3 = ROLLOUT(bj.RigidPlant(PARAMS, 0.3), ctrl, gains, traj)
+    # (the same static arguments as the test above: no new compile)
+    r0 = ROLLOUT(bj.RigidPlant(PARAMS, 0.0), ctrl, gains, traj, solver=bj.SolverConfig(), n_save=201)
+    r3 = ROLLOUT(bj.RigidPlant(PARAMS, 0.3), ctrl, gains, traj, solver=bj.SolverConfig(), n_save=201)
     assert int(r0.failure) == 0 and int(r3.failure) == 0
     assert float(jnp.sum(r3.iae)) > 1e3 * float(jnp.sum(r0.iae))
 
@@ -156,10 +163,13 @@ def _gain_batch(name, traj):
 
 @functools.lru_cache(maxsize=None)
 def _grad_problem(name, cfg_key):
-    """Compiled primal / jacrev / jacfwd (single and vmapped) of [sum IAE, sum ISV].
+    """Compiled jacobians of the criteria J = [sum IAE, sum ISV], single and vmapped.
 
     ``cfg_key`` is "fixed" (Tsit5, dt = 1 ms) or "adaptive" (rtol 1e-10). Each function is
-    built lazily so a test compiles only what it uses.
+    built lazily and cached, so a test compiles only what it uses. Every function returns
+    ``(jacobian, (J, failure))``; ``value(v, kind)`` evaluates J (for finite differences)
+    with an already compiled ``kind``, asserting the run is stable; compiling a separate
+    primal would cost more than the few extra derivative evaluations.
     """
     plant = bj.RigidPlant(PARAMS, 0.3)  # an unmodelled payload: errors are not zero
     traj = SHORT_T1
@@ -172,18 +182,21 @@ def _grad_problem(name, cfg_key):
 
     def crit(v, cfg):
         r = bj.rollout(plant, ctrl, _unflat(g, v), traj, solver=cfg)
-        return jnp.stack([jnp.sum(r.iae), jnp.sum(r.isv)])
+        return jnp.stack([jnp.sum(r.iae), jnp.sum(r.isv)]), r.failure
 
-    crit_rev = functools.partial(crit, cfg=rev_cfg)
-    crit_fwd = functools.partial(crit, cfg=fwd_cfg)
+    def crit_rev(v):
+        J, failure = crit(v, rev_cfg)
+        return J, (J, failure)
+
+    def crit_fwd(v):
+        J, failure = crit(v, fwd_cfg)
+        return J, (J, failure)
+
     builders = {
-        "primal": lambda: jax.jit(crit_fwd),
-        "failure": lambda: jax.jit(lambda v: bj.rollout(plant, ctrl, _unflat(g, v), traj,
-                                                        solver=fwd_cfg).failure),
-        "rev": lambda: jax.jit(jax.jacrev(crit_rev)),
-        "fwd": lambda: jax.jit(jax.jacfwd(crit_fwd)),
-        "vrev": lambda: jax.jit(jax.vmap(jax.jacrev(crit_rev))),
-        "vfwd": lambda: jax.jit(jax.vmap(jax.jacfwd(crit_fwd))),
+        "rev": lambda: jax.jit(jax.jacrev(crit_rev, has_aux=True)),
+        "fwd": lambda: jax.jit(jax.jacfwd(crit_fwd, has_aux=True)),
+        "vrev": lambda: jax.jit(jax.vmap(jax.jacrev(crit_rev, has_aux=True))),
+        "vfwd": lambda: jax.jit(jax.vmap(jax.jacfwd(crit_fwd, has_aux=True))),
     }
     cache = {}
 
@@ -192,7 +205,18 @@ def _grad_problem(name, cfg_key):
             cache[kind] = builders[kind]()
         return cache[kind]
 
-    return get, V
+    def jac(kind, v):
+        D, (J, failure) = get(kind)(v)
+        assert np.all(np.asarray(failure) == 0), failure
+        assert np.all(np.isfinite(np.asarray(J))), J
+        return np.asarray(D)
+
+    def value(v, kind):
+        _, (J, failure) = get(kind)(v)
+        assert int(failure) == 0, bj.failure_reason(failure)
+        return np.asarray(J)
+
+    return jac, value, V
 
 
 def _central_fd(f, v, rel_step):
@@ -203,98 +227,109 @@ def _central_fd(f, v, rel_step):
     return np.stack(cols, axis=1)  # [output, gain]
 
 
-def _assert_grad_close(ad, ref, v, rtol, what):
+def _assert_grad_close(ad, ref, v, rtol, what, floor=1e-6):
     """Compare scaled sensitivities v_k dJ/dv_k per criterion (the gains have mixed units).
 
-    Each entry must agree to ``rtol`` relative, with a floor of 1e-6 of the largest
-    sensitivity of that criterion (for gains that hardly matter).
+    Each entry must agree to ``rtol`` relative, with a floor of ``floor`` times the
+    largest sensitivity of that criterion (for gains that hardly matter).
     """
     ad, ref, v = np.asarray(ad), np.asarray(ref), np.asarray(v)
     s_ad, s_ref = ad * v, ref * v
-    floor = 1e-6 * np.max(np.abs(s_ref), axis=1, keepdims=True)
+    tiny = floor * np.max(np.abs(s_ref), axis=1, keepdims=True)
     err = np.abs(s_ad - s_ref)
-    ok = err <= rtol * np.abs(s_ref) + floor
+    ok = err <= rtol * np.abs(s_ref) + tiny
     assert np.all(np.isfinite(ad)), (what, ad)
-    assert np.all(ok), f"{what}: max rel err {np.max(err / (np.abs(s_ref) + floor)):.3g}\nAD {s_ad}\nref {s_ref}"
+    assert np.all(ok), (f"{what}: max rel err {np.max(err / (np.abs(s_ref) + tiny)):.3g}\n"
+                        f"AD  {s_ad}\nref {s_ref}")
 
 
 ALL_CONTROLLERS = list(bj.CONTROLLERS)
 
 
+def _params_with_default(names_default, *extra):
+    """pytest params over ALL_CONTROLLERS (x extra), ``slow`` outside names_default."""
+    out = []
+    for name in ALL_CONTROLLERS:
+        for e in extra or (None,):
+            vals = (name,) if e is None else (name, e)
+            fast = name in names_default and (e is None or e in names_default[name])
+            out.append(pytest.param(*vals, marks=() if fast else pytest.mark.slow))
+    return out
+
+
 @pytest.mark.parametrize("name", ALL_CONTROLLERS)
 def test_gradients_match_finite_differences(name):
-    """Single rollout, fixed step: jacrev and jacfwd of [IAE, ISV] vs central FD, every gain."""
-    get, V = _grad_problem(name, "fixed")
+    """Single rollout, fixed step: jacrev and jacfwd of [IAE, ISV] vs central FD, every gain.
+
+    The equilibrium start depends on the gains (integrator state, or the sag offset of the
+    sliding modes), so this also checks the implicit derivative of the root solve.
+    """
+    jac, value, V = _grad_problem(name, "fixed")
     v = V[0]
-    assert int(get("failure")(v)) == 0
-    J = np.asarray(get("primal")(v))
-    assert np.all(np.isfinite(J)) and np.all(J > 0)
-    fd = _central_fd(get("primal"), v, 1e-5)
-    assert np.max(np.abs(fd * np.asarray(v))) > 0
-    rev = get("rev")(v)
-    fwd = get("fwd")(v)
+    rev = jac("rev", v)
+    fwd = jac("fwd", v)
+    J = value(v, "fwd")
+    assert np.all(J > 0)
+    fd = _central_fd(lambda w: value(w, "fwd"), v, 1e-5)
     _assert_grad_close(rev, fd, v, 1e-4, f"{name} jacrev vs FD")
     _assert_grad_close(fwd, fd, v, 1e-4, f"{name} jacfwd vs FD")
     # The two modes differentiate the same discrete solve: they agree to rounding.
     _assert_grad_close(rev, fwd, v, 1e-9, f"{name} jacrev vs jacfwd")
 
 
-# vmapped fixed-step gradients: two controllers by default (one with an integrator and a
-# gain-dependent equilibrium start, one with a switching law), the rest marked slow.
-VMAP_DEFAULT = ("pid-joint", "smc-bs")
-VMAP_PARAMS = [
-    pytest.param(name, marks=() if name in VMAP_DEFAULT else pytest.mark.slow)
-    for name in ALL_CONTROLLERS
-]
-
-
-@pytest.mark.parametrize("name", VMAP_PARAMS)
+# vmapped fixed-step gradients: all marked slow (the default run checks vmapped
+# gradients with adaptive steps below, the harder case); run with -m slow.
+@pytest.mark.parametrize("name", _params_with_default({}))
 def test_vmapped_gradients_equal_unbatched_and_fd(name):
     """jax.vmap over 3 gain sets: each member's gradient is its unbatched gradient and FD."""
-    get, V = _grad_problem(name, "fixed")
-    vrev = np.asarray(get("vrev")(V))
-    vfwd = np.asarray(get("vfwd")(V))
+    jac, value, V = _grad_problem(name, "fixed")
+    vrev = jac("vrev", V)
+    vfwd = jac("vfwd", V)
     assert vrev.shape == (3, 2, V.shape[1])
     for b in range(3):
         v = V[b]
-        assert int(get("failure")(v)) == 0
-        rev = np.asarray(get("rev")(v))
+        rev = jac("rev", v)
         _assert_grad_close(vrev[b], rev, v, 1e-10, f"{name}[{b}] vmapped jacrev vs unbatched")
         _assert_grad_close(vfwd[b], rev, v, 1e-9, f"{name}[{b}] vmapped jacfwd vs unbatched jacrev")
-        fd = _central_fd(get("primal"), v, 1e-5)
+        fd = _central_fd(lambda w: value(w, "fwd"), v, 1e-5)
         _assert_grad_close(vrev[b], fd, v, 1e-4, f"{name}[{b}] vmapped jacrev vs FD")
     # The three gain sets really differ in their gradients (the batch is not degenerate).
     assert np.max(np.abs(vrev[1] - vrev[0])) > 1e-3 * np.max(np.abs(vrev[0]))
 
 
-ADAPTIVE_DEFAULT = ("smc-bs",)
-ADAPTIVE_PARAMS = [
-    pytest.param(name, marks=() if name in ADAPTIVE_DEFAULT else pytest.mark.slow)
-    for name in ALL_CONTROLLERS
-]
+@pytest.mark.parametrize("name,mode", _params_with_default({"pid-joint": ("rev",)}, "rev", "fwd"))
+def test_vmapped_adaptive_gradients_equal_unbatched(name, mode):
+    """Adaptive steps (rtol 1e-10): vmapped gradients equal the unbatched ones.
 
+    Under vmap every member keeps its own step-size sequence; a batched adjoint that mixed
+    them, or dropped the cotangents of members that finished early, would show here.
 
-@pytest.mark.parametrize("name", ADAPTIVE_PARAMS)
-def test_vmapped_adaptive_gradients_equal_unbatched(name):
-    """Adaptive steps (rtol 1e-10): vmapped gradients equal the unbatched ones to 1e-8.
-
-    Under vmap every member keeps its own step-size sequence; a batched adjoint that mixes
-    them (or drops the finished members' cotangents) would show here. The adaptive
-    gradient must also match finite differences (FD of an adaptive solve is noisy at the
-    level of the tolerance, so a larger step).
+    The smooth criterion (ISV, the integral of F^2) must agree to 1e-8. The IAE gradient
+    is the quadrature of sign(e) de/dgain, discontinuous at every zero crossing of e, so it
+    is only first-order accurate in the local step: vmap's different rounding (~1e-16)
+    tips an occasional accept/reject decision, the step sequences then differ, and the IAE
+    gradients move by up to ~1e-3 of the largest sensitivity (the primal IAE by ~1e-8).
+    That is accuracy, not batching (the ISV shows it), so IAE is held to 2e-3 only.
+    Both are also checked against central finite differences of the adaptive criteria.
+    (The FD step must stay small: IAE is not smooth everywhere in the gains. For
+    pid-joint the y error of the hold phase is nearly one gain-dependent constant that
+    passes through zero at gp_x about 5e-4 above the default, so IAE_y has a V-shaped
+    minimum there and a 1e-3 step gives half the derivative.)
     """
-    get, V = _grad_problem(name, "adaptive")
-    vrev = np.asarray(get("vrev")(V))
-    vfwd = np.asarray(get("vfwd")(V))
+    jac, value, V = _grad_problem(name, "adaptive")
+    batched = jac("v" + mode, V)
     for b in range(3):
         v = V[b]
-        rev = np.asarray(get("rev")(v))
-        fwd = np.asarray(get("fwd")(v))
-        _assert_grad_close(vrev[b], rev, v, 1e-8, f"{name}[{b}] adaptive vmapped jacrev vs unbatched")
-        _assert_grad_close(vfwd[b], fwd, v, 1e-8, f"{name}[{b}] adaptive vmapped jacfwd vs unbatched")
-        _assert_grad_close(rev, fwd, v, 1e-6, f"{name}[{b}] adaptive jacrev vs jacfwd")
-    fd = _central_fd(get("primal"), V[0], 1e-4)
-    _assert_grad_close(vrev[0], fd, V[0], 1e-4, f"{name} adaptive jacrev vs FD")
+        single = jac(mode, v)
+        _assert_grad_close(batched[b][1:], single[1:], v, 1e-8,
+                           f"{name}[{b}] adaptive vmapped {mode} vs unbatched, ISV")
+        _assert_grad_close(batched[b][:1], single[:1], v, 2e-3,
+                           f"{name}[{b}] adaptive vmapped {mode} vs unbatched, IAE", floor=2e-3)
+    fd = _central_fd(lambda w: value(w, mode), V[0], 1e-5)
+    _assert_grad_close(batched[0][1:], fd[1:], V[0], 1e-4, f"{name} adaptive {mode} vs FD, ISV",
+                       floor=1e-5)
+    _assert_grad_close(batched[0][:1], fd[:1], V[0], 2e-3, f"{name} adaptive {mode} vs FD, IAE",
+                       floor=2e-3)
 
 
 # --------------------------------------------------------------------------------------
@@ -303,42 +338,60 @@ def test_vmapped_adaptive_gradients_equal_unbatched(name):
 
 
 def test_diverging_batch_member_leaves_the_others_untouched():
-    """ctc from rest with a 0.3 kg payload: omega = 10 rad/s falls, 20 and 30 hold it."""
+    """ctc from rest with a 0.3 kg payload: omega = 10 rad/s falls, 20 and 30 hold it.
+
+    Batched with the falling member or with a stable one in its place, the others are
+    bit-identical (the failure does not leak), with adaptive and with fixed steps. Against
+    the same run alone they agree to 1e-12 with fixed steps. (With adaptive steps vmap's
+    different rounding, ~1e-16, can tip a step-size decision: about 1e-9 relative at the
+    default rtol 1e-7, so that comparison is made with fixed steps.)
+    """
     traj = bj.paper_trajectory("T1", horizon=0.5)
     plant = bj.RigidPlant(PARAMS, 0.3)
     ctrl = bj.make_controller("ctc", PARAMS)
     g = ctrl.default_gains(10.0, traj.start)
+    keys = ("iae", "isv", "t_end", "final_state", "P", "force")
 
-    def run(w):
-        gains = g.replace(kp=g.kp * w**2, kd=g.kd * w, ki=g.ki * w**3)
-        return bj.rollout(plant, ctrl, gains, traj, start="rest", n_save=51)
+    for cfg in (bj.SolverConfig(), FIXED):
+        def run(w, cfg=cfg):
+            gains = g.replace(kp=g.kp * w**2, kd=g.kd * w, ki=g.ki * w**3)
+            return bj.rollout(plant, ctrl, gains, traj, start="rest", solver=cfg, n_save=51)
 
-    ws = jnp.array([2.0, 1.0, 3.0])
-    batch = _np(eqx.filter_jit(jax.vmap(run))(ws))
-    single = eqx.filter_jit(run)
-    alone = [_np(single(w)) for w in ws]
+        batched = eqx.filter_jit(jax.vmap(run))
+        with_fail = _np(batched(jnp.array([2.0, 1.0, 3.0])))
+        without = _np(batched(jnp.array([2.0, 2.5, 3.0])))
+        if cfg is FIXED:
+            single = eqx.filter_jit(run)
+            alone = [_np(single(jnp.asarray(w))) for w in (2.0, 1.0, 3.0)]
+        else:
+            alone = None
 
-    assert batch.failure[1] != 0 and alone[1].failure != 0
-    assert "low_singularity" in bj.failure_reason(batch.failure[1])
-    assert batch.t_end[1] < traj.horizon
-    for b in (0, 2):
-        assert batch.failure[b] == 0 and alone[b].failure == 0
-        assert batch.t_end[b] == pytest.approx(traj.horizon)
-        for key in ("iae", "isv", "final_state", "P", "force"):
-            got, want = getattr(batch, key)[b], getattr(alone[b], key)
-            assert np.all(np.isfinite(got)), (b, key)
-            np.testing.assert_allclose(got, want, rtol=1e-12, atol=0, err_msg=f"member {b} {key}")
-    # The failing member: same flags and time alone and batched, finite criteria up to the
-    # failure, samples after it marked inf, nowhere NaN.
-    assert batch.failure[1] == alone[1].failure
-    np.testing.assert_allclose(batch.t_end[1], alone[1].t_end, rtol=1e-12)
-    np.testing.assert_allclose(batch.iae[1], alone[1].iae, rtol=1e-12)
-    for key in ("iae", "isv", "t_end", "final_state", "P", "P_ref", "force", "ts"):
-        assert not np.any(np.isnan(getattr(batch, key))), key
-    assert np.all(np.isfinite(batch.iae[1])) and np.all(np.isfinite(batch.isv[1]))
-    after = ~np.isfinite(batch.ts[1])
-    assert after.any() and np.all(np.isinf(batch.P[1][after]))
-    assert np.all(np.isfinite(batch.P[1][~after]))
+        assert with_fail.failure[1] != 0
+        assert "low_singularity" in bj.failure_reason(with_fail.failure[1])
+        assert with_fail.t_end[1] < 0.5 * traj.horizon
+        assert np.all(without.failure == 0)
+        for b in (0, 2):
+            assert with_fail.failure[b] == 0
+            assert with_fail.t_end[b] == pytest.approx(traj.horizon)
+            for key in keys:
+                got = getattr(with_fail, key)[b]
+                assert np.all(np.isfinite(got)), (b, key)
+                np.testing.assert_array_equal(got, getattr(without, key)[b], err_msg=f"member {b} {key}")
+                if alone is not None:
+                    np.testing.assert_allclose(got, getattr(alone[b], key), rtol=1e-12, atol=0,
+                                               err_msg=f"member {b} {key} vs alone")
+        # The failing member: finite criteria up to the failure, the same time batched and
+        # alone, samples after it marked inf, nowhere NaN.
+        if alone is not None:
+            assert alone[1].failure == with_fail.failure[1]
+            np.testing.assert_allclose(with_fail.t_end[1], alone[1].t_end, rtol=1e-12)
+            np.testing.assert_allclose(with_fail.iae[1], alone[1].iae, rtol=1e-12)
+        for key in keys + ("P_ref", "ts"):
+            assert not np.any(np.isnan(getattr(with_fail, key))), key
+        assert np.all(np.isfinite(with_fail.iae[1])) and np.all(np.isfinite(with_fail.isv[1]))
+        after = ~np.isfinite(with_fail.ts[1])
+        assert after.any() and np.all(np.isinf(with_fail.P[1][after]))
+        assert np.all(np.isfinite(with_fail.P[1][~after]))
 
 
 # --------------------------------------------------------------------------------------
@@ -346,49 +399,46 @@ def test_diverging_batch_member_leaves_the_others_untouched():
 # --------------------------------------------------------------------------------------
 
 
-def test_boundary_layer_tends_to_exact_sign_in_sampled_mode():
+@pytest.mark.parametrize("sign", ["tanh", pytest.param("sat", marks=pytest.mark.slow)])
+def test_boundary_layer_tends_to_exact_sign_in_sampled_mode(sign):
     """smc-bs at 500 Hz, rigid plant with a 0.3 kg payload, cold start.
 
     At 500 Hz the exact-sign loop chatters (S moves by about gamma h = 0.08 m/s per
     sample), so for eps much below that the IAE of the boundary-layer law is *not* a
-    smooth function of eps: the two runs coincide until the first sample at which
-    |S| < ~20 eps (where tanh(S/eps) differs from sign(S) in double precision) and then
-    part ways. What is monotone, and is checked: the time of the first disagreement
-    never decreases as eps decreases, the IAE difference vanishes once eps is below the
-    smallest sampled |S|, and it is small one decade before.
+    smooth function of eps (for eps = 1e-2, 1e-3, 1e-4, 1e-5 the relative IAE difference
+    is about 0.58, 0.19, 0.28, 0.44): the two runs coincide until the first sample at
+    which |S| < ~20 eps (where tanh(S/eps) differs from sign(S) in double precision) and
+    then part ways. What is monotone, and is checked: the first sample at which the
+    forces disagree never comes earlier as eps decreases, the IAE difference vanishes
+    once eps is below the smallest sampled |S|, and it is small one decade before.
     """
     traj = bj.paper_trajectory("T1", horizon=0.5)
     plant = bj.RigidPlant(PARAMS, 0.3)
     eps_list = jnp.array([1e-2, 1e-3, 1e-4, 1e-6, 1e-8])
-    runs = {}
-    for sign in ("exact", "tanh", "sat"):
-        ctrl = bj.make_controller("smc-bs", PARAMS, sign=sign)
-        g = ctrl.default_gains(10.0, traj.start)
-        if sign == "exact":
-            runs[sign] = _np(ROLLOUT(plant, ctrl, g, traj, start="rest", sample_rate=500.0, n_save=1))
-            continue
-
-        def one(eps, ctrl=ctrl, g=g):
-            return bj.rollout(plant, ctrl, g.replace(eps=jnp.full(2, eps)), traj, start="rest",
-                              sample_rate=500.0, n_save=1)
-
-        runs[sign] = _np(eqx.filter_jit(jax.vmap(one))(eps_list))
-    ex = runs["exact"]
+    exact = bj.make_controller("smc-bs", PARAMS, sign="exact")
+    g = exact.default_gains(10.0, traj.start)
+    ex = _np(ROLLOUT(plant, exact, g, traj, start="rest", sample_rate=500.0, n_save=1))
     assert ex.failure == 0 and ex.force.shape == (250, 2)
     assert np.all(np.isfinite(ex.force))
-    for sign in ("tanh", "sat"):
-        r = runs[sign]
-        assert np.all(r.failure == 0), r.failure
-        d_iae = np.sum(np.abs(r.iae - ex.iae), axis=1) / np.sum(ex.iae)
-        d_isv = np.sum(np.abs(r.isv - ex.isv), axis=1) / np.sum(ex.isv)
-        differs = np.any(np.abs(r.force - ex.force[None]) > 1e-9, axis=2)  # [eps, sample]
-        first = np.where(differs.any(axis=1), differs.argmax(axis=1), differs.shape[1])
-        assert np.all(np.diff(first) >= 0), (sign, first)
-        assert first[0] < 10, (sign, first)  # eps = 1e-2: the boundary layer acts at once
-        assert first[-1] == differs.shape[1], (sign, first)  # eps = 1e-8: never differs
-        assert d_iae[-1] < 1e-12 and d_isv[-1] < 1e-12, (sign, d_iae, d_isv)
-        assert d_iae[-2] < 1e-2 and d_isv[-2] < 1e-2, (sign, d_iae, d_isv)
-        assert d_iae[-2] < d_iae[0], (sign, d_iae)
+
+    ctrl = bj.make_controller("smc-bs", PARAMS, sign=sign)
+
+    def one(eps):
+        return bj.rollout(plant, ctrl, g.replace(eps=jnp.full(2, eps)), traj, start="rest",
+                          sample_rate=500.0, n_save=1)
+
+    r = _np(eqx.filter_jit(jax.vmap(one))(eps_list))
+    assert np.all(r.failure == 0), r.failure
+    d_iae = np.sum(np.abs(r.iae - ex.iae), axis=1) / np.sum(ex.iae)
+    d_isv = np.sum(np.abs(r.isv - ex.isv), axis=1) / np.sum(ex.isv)
+    differs = np.any(np.abs(r.force - ex.force[None]) > 1e-9, axis=2)  # [eps, sample]
+    first = np.where(differs.any(axis=1), differs.argmax(axis=1), differs.shape[1])
+    assert np.all(np.diff(first) >= 0), first
+    assert first[0] < 10, first  # eps = 1e-2: the boundary layer acts at once
+    assert first[-1] == differs.shape[1], first  # eps = 1e-8: never differs
+    assert d_iae[-1] < 1e-12 and d_isv[-1] < 1e-12, (d_iae, d_isv)
+    assert d_iae[-2] < 1e-2 and d_isv[-2] < 1e-2, (d_iae, d_isv)
+    assert d_iae[-2] < d_iae[0], d_iae
 
 
 # --------------------------------------------------------------------------------------
@@ -476,5 +526,7 @@ def test_rk4_fixed_step_matches_tsit5():
     r4 = _np(ROLLOUT(plant, ctrl, gains, traj, solver=bj.SolverConfig(solver="rk4", dt=1e-3)))
     r5 = _np(ROLLOUT(plant, ctrl, gains, traj, solver=FIXED))
     assert r4.failure == 0 and r5.failure == 0
-    np.testing.assert_allclose(r4.iae, r5.iae, rtol=1e-6)
-    np.testing.assert_allclose(r4.isv, r5.isv, rtol=1e-6)
+    # ISV is smooth: both fourth/fifth-order solutions agree closely. IAE integrates |e|,
+    # whose kinks at zero crossings make any RK quadrature low order there.
+    np.testing.assert_allclose(r4.isv, r5.isv, rtol=1e-7)
+    np.testing.assert_allclose(r4.iae, r5.iae, rtol=1e-5)
