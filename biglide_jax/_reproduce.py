@@ -163,7 +163,8 @@ def _claims(rows_e, rows_r, series_e, series_r, cap):
         out.append((f"CTC and SMC are more sensitive to the payload than SMC-BS ({plant} plant)",
                     "agrees" if sens else "disagrees",
                     "IAE added by the payload, summed over T1-T4 (fail: not stable on all four "
-                    "at both payloads): " + ", ".join(f"{c} {_fmt(v)} m s" for c, v in added.items())))
+                    "at both payloads): " + ", ".join(
+                        f"{c} {_fmt(v)}" + (" m s" if np.isfinite(v) else "") for c, v in added.items())))
     return out
 
 
@@ -333,8 +334,8 @@ def _report(params, rows_e, rows_r, sens_rows, cap, cap_traj, eig, claims, figur
         "k_d term for CTC, and for the sliding modes the boundary layer's gain gamma/eps = "
         f"{DEFAULT_SWITCHING_GAIN / 0.05:g} 1/s on S) still has gain there. omega <= omega_r/2 "
         "is therefore not enough unless the joint is well damped: the table shows the loops "
-        "turning stable as the damping ratio rises to 0.6, and the sliding modes last because "
-        "of their high-gain boundary layer.",
+        "turning stable as the damping ratio rises to 0.6, the sliding modes last, because "
+        "their boundary layer adds a gain of gamma/eps to the loop: they are the least stable of all.",
         "",
         "## Sensitivity: joint damping and measurement",
         "",
@@ -405,12 +406,13 @@ def _report(params, rows_e, rows_r, sens_rows, cap, cap_traj, eig, claims, figur
     lines += [
         "",
         "Where we disagree, the reasons are the ones above: on the elastic plant calibrated to "
-        "the paper's 29 rad/s with a 0.3 damping ratio the pole-placement gains are not stable "
-        "with link measurement, so no controller reproduces the paper's clean responses; the "
-        "paper's 0.816 kg payload (24 times the platform mass) is beyond what the calibrated "
-        "joints can carry in a 7 cm workspace; and on the rigid plant, where the model is exact "
-        "but for the payload, the sliding-mode laws with switching gains that dominate the "
-        "payload hold it, as the paper says.",
+        "the paper's 29 rad/s with a 0.3 damping ratio, the pole-placement gains are unstable with "
+        "link measurement near the low singularity (the eigenvalue table), so no controller "
+        "reproduces the paper's clean responses on all four trajectories. On the rigid plant, "
+        "where the model is exact but for the payload, the controllers that carry the full "
+        f"{float(params.dm_paper):g} kg on T1-T4 are: "
+        + (", ".join(c for c, v in cap["rigid"].items() if v >= float(params.dm_paper)) or "none")
+        + ".",
         "",
         "## Figures",
         "",
