@@ -443,6 +443,12 @@ def build_parser():
     sp.add_argument("--no-progress", action="store_true", help="no progress bar")
     sp.add_argument("--json", action="store_true", help="last stdout line: a JSON summary")
     sp.set_defaults(func=cmd_reproduce)
+
+    from ._bench import add_parser as add_bench
+    from ._tuning import add_parser as add_tune
+
+    add_tune(sub, parents=[common])
+    add_bench(sub)
     return parser
 
 

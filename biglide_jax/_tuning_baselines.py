@@ -1,0 +1,109 @@
+"""Black-box baselines for ``biglide tune``: CMA-ES (the ``cma`` package) and random search.
+
+(The scripts in ``tuning/`` use these through ``tuning/baselines.py``; ``biglide tune``
+runs one seed of each at its own budget for the report.)
+
+Both optimise the *same* objective as the gradient tuner (``Problem.objective``: IAE and
+ISV over the scenario set, normalised by the pole-placement baseline, failure penalty)
+over the *same* raw parameters (``Problem.param``: every raw vector is a feasible gain
+set, so the pole constraint holds for every candidate), under the *same* rollout budget:
+one objective evaluation simulates one rollout per scenario, and a gradient step of the
+gradient tuner counts as the rollouts it differentiates, so ``budget`` rollouts buy
+``budget / n_scenarios`` evaluations here and as many gradient steps there.
+
+Each returns a trace: a list of ``(rollouts, objective, best_so_far)`` and the best raw
+point. Both start from the pole-placement point (the gradient tuner's start): CMA-ES as
+its mean, random search as its first sample.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+RANDOM_BOX = 5.0  # raw parameters drawn uniformly in [-5, 5]: sigmoid(5) = 0.993 covers the set
+CMA_SIGMA0 = 2.0  # initial CMA-ES step in raw units: a fifth of the random-search box
+
+
+def _trace_append(trace, rollouts, value, best):
+    trace.append(dict(rollouts=int(rollouts), objective=float(value), best=float(best)))
+
+
+def cma_es(problem, budget: int, *, sigma0: float = CMA_SIGMA0, seed: int = 0, popsize: int | None = None,
+           progress=None) -> dict:
+    """CMA-ES on the raw parameters, ``budget`` rollouts (``budget // n`` evaluations)."""
+    import cma
+
+    obj, eps = problem.objective, problem.final_eps
+    n = obj.n
+    evals = max(budget // n, 1)
+    x0 = np.asarray(problem.raw0, dtype=float).ravel()
+    opts = {"seed": seed + 1, "verbose": -9, "maxfevals": evals, "tolfun": 0, "tolx": 0,
+            "tolfunhist": 0, "tolstagnation": 10 ** 9}
+    if popsize:
+        opts["popsize"] = popsize
+    es = cma.CMAEvolutionStrategy(x0, sigma0, opts)
+    trace, best, best_x, used = [], np.inf, x0, 0
+    t0 = time.perf_counter()
+    while used < evals:
+        xs = es.ask()
+        xs = xs[: evals - used]
+        vals = []
+        for x in xs:
+            v, _, _ = obj.value(np.reshape(x, np.shape(problem.raw0)), eps)
+            used += 1
+            if v < best:
+                best, best_x = v, np.array(x)
+            vals.append(v)
+            _trace_append(trace, used * n, v, best)
+            if progress is not None:
+                progress.update(n)
+        if len(xs) == es.popsize:
+            es.tell(xs, vals)
+        else:
+            break
+    return dict(method="cma-es", trace=trace, best=best, raw=best_x.reshape(np.shape(problem.raw0)),
+                seconds=time.perf_counter() - t0, seed=seed, popsize=es.popsize, sigma0=sigma0)
+
+
+def random_search(problem, budget: int, *, seed: int = 0, box: float = RANDOM_BOX, progress=None) -> dict:
+    """Uniform samples of the raw box (the first one the pole-placement start)."""
+    obj, eps = problem.objective, problem.final_eps
+    n = obj.n
+    evals = max(budget // n, 1)
+    rng = np.random.default_rng(seed)
+    shape = np.shape(problem.raw0)
+    trace, best, best_x = [], np.inf, np.asarray(problem.raw0)
+    t0 = time.perf_counter()
+    for i in range(evals):
+        x = np.asarray(problem.raw0) if i == 0 else rng.uniform(-box, box, size=shape)
+        v, _, _ = obj.value(x, eps)
+        if v < best:
+            best, best_x = v, x
+        _trace_append(trace, (i + 1) * n, v, best)
+        if progress is not None:
+            progress.update(n)
+    return dict(method="random", trace=trace, best=best, raw=best_x, seconds=time.perf_counter() - t0,
+                seed=seed, box=box)
+
+
+def gradient(problem, budget: int, progress: bool = False) -> dict:
+    """The gradient tuner (``biglide tune``'s optimiser) with ``budget // n`` steps."""
+    import dataclasses
+
+    from . import _tuning as tu
+
+    n = problem.objective.n
+    steps = max(budget // n, 1)
+    cfg = dataclasses.replace(problem.config, steps=steps)
+    prob = dataclasses.replace(problem, config=cfg)
+    t0 = time.perf_counter()
+    state = tu.optimise(prob, out_dir=None, progress=progress, measure=False)
+    trace, best = [], np.inf
+    for k, row in enumerate(state["history"]):
+        best = min(best, row["objective"])
+        _trace_append(trace, (k + 1) * n, row["objective"], best)
+    raw = state["best"]["raw"]  # the best evaluated iterate, inside the budget
+    return dict(method="gradient", trace=trace, best=best, raw=raw, seconds=time.perf_counter() - t0,
+                steps=steps, grad_mode=state["grad_mode"])

@@ -1,0 +1,270 @@
+"""The throughput path (``bj.batched_rollout``) against the modular closed loop.
+
+* The fused vector field equals ``_Loop.vector_field`` (plant + measurement + controller
+  + reference + cost, written module by module) to rounding, for every plant, friction
+  law, measurement, controller, sign mode and reference kind, at random states.
+* ``batched_rollout`` equals ``jax.vmap(rollout)`` with the same fixed-step solver:
+  criteria, final states, failure bits and failure times, members batched along any of
+  plant, gains and trajectory, a failing member next to a stable one, the generic
+  (unfused) fallback, a horizon that is not a multiple of the step, ``max_steps``.
+* Its gradients with respect to the gains, reverse and forward mode, equal those of the
+  diffrax rollout; float32 runs and stays close.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import biglide_jax as bj
+from biglide_jax import _fastloop as fl
+from biglide_jax._closedloop import _Loop
+
+PARAMS = bj.paper_params()
+P06 = PARAMS.replace(zeta_t=0.6, b_t=bj.calibrate_damping(PARAMS, 0.6))
+SHORT = bj.Quintic((-0.04, 0.025), (0.04, 0.03), move_time=0.3, horizon=0.4)
+FIXED = bj.SolverConfig(solver="tsit5", dt=1e-3)
+
+
+def _plants():
+    yield "elastic-smooth-link", bj.ElasticPlant(P06, 0.1)
+    yield "elastic-smooth-motor", bj.ElasticPlant(P06, 0.1, measurement="motor")
+    yield "elastic-exact-link", bj.ElasticPlant(P06, 0.0, friction="exact")
+    yield "elastic-none-motor", bj.ElasticPlant(P06, 0.0, friction="none", measurement="motor")
+    yield "rigid", bj.RigidPlant(PARAMS, 0.2)
+
+
+PLANTS = dict(_plants())
+SIGNED = {"smc", "smc-bs"}
+CASES = [(pn, cn, s) for pn, cn in itertools.product(PLANTS, bj.CONTROLLERS)
+         for s in (("tanh", "sat", "exact") if cn in SIGNED else ("tanh",))]
+
+
+def _random_states(plant, ctrl, n, key):
+    """States around the rest state at a T1-like pose, velocities of a real motion."""
+    x0 = np.asarray(plant.rest_state(jnp.array([-0.01, 0.03])))
+    rng = np.random.default_rng(key)
+    npos = plant.n_pos
+    pos = x0[:npos] + rng.normal(0.0, 2e-3, (n, npos))
+    vel = rng.normal(0.0, 0.05, (n, npos))
+    vel[: n // 4] *= 1e-3  # near the friction's stick band too
+    c = rng.normal(0.0, 1e-3, (n, ctrl.n_state))
+    cost = np.abs(rng.normal(0.0, 1.0, (n, 4)))
+    return np.concatenate([pos, vel, c, cost], 1)
+
+
+@pytest.mark.parametrize("case", CASES, ids=["-".join(c) for c in CASES])
+@pytest.mark.parametrize("traj", ["quintic", "hold"])
+def test_fused_field_equals_modular_field(case, traj):
+    pname, cname, sign = case
+    plant = PLANTS[pname]
+    ctrl = bj.make_controller(cname, PARAMS, sign=sign)
+    tr = SHORT if traj == "quintic" else bj.Hold((0.01, 0.035), horizon=0.4)
+    g = ctrl.default_gains(10.0, tr.start)
+    n = 32
+    Z = _random_states(plant, ctrl, n, hash(case) % 2**32)
+    nx, nc = plant.state_size, ctrl.n_state
+    for t in (0.0, 0.1234, 0.35):
+        def modular(z):
+            dx, dc, dcost = _Loop(plant, ctrl, g, tr).vector_field(
+                t, (z[:nx], z[nx:nx + nc], z[nx + nc:]), None)
+            return jnp.concatenate([dx, dc, dcost])
+
+        want = np.asarray(jax.vmap(modular)(jnp.asarray(Z)))
+        coef = fl._prepare(plant, ctrl, g, tr)
+        fused = fl._fused_for(plant, ctrl, tr)
+        got = fused(coef, t, tuple(jnp.asarray(Z[:, i]) for i in range(Z.shape[1])))
+        got = np.stack([np.broadcast_to(np.asarray(v), (n,)) for v in got], 1)
+        scale = np.max(np.abs(want), axis=0) + 1e-300
+        np.testing.assert_array_less(np.abs(got - want) / scale, 1e-11, err_msg=f"t={t}")
+
+
+def _vmap_rollout(plant, ctrl, gains, traj, axes, solver, start="equilibrium"):
+    def one(pl, g, tr):
+        return bj.rollout(pl, ctrl, g, tr, solver=solver, start=start)
+
+    return jax.tree.map(np.asarray, eqx.filter_jit(jax.vmap(one, in_axes=axes))(plant, gains, traj))
+
+
+def _assert_same(got, want, rtol=1e-9):
+    got = jax.tree.map(np.asarray, got)
+    np.testing.assert_array_equal(got.failure, want.failure)
+    np.testing.assert_allclose(got.t_end, want.t_end, rtol=1e-12)
+    np.testing.assert_allclose(got.state0, want.state0, rtol=0, atol=1e-14)
+    for key in ("iae", "isv", "final_state"):
+        a, b = getattr(got, key), getattr(want, key)
+        np.testing.assert_allclose(a, b, rtol=rtol, atol=rtol * np.max(np.abs(b)), err_msg=key)
+
+
+def _gain_set(ctrl, traj, n):
+    g = ctrl.default_gains(10.0, traj.start)
+    scale = np.linspace(0.9, 1.1, n)
+    return bj.stack([g.replace(**{k: getattr(g, k) * s for k in g.KEYS if k != "eps"})
+                     for s in scale])
+
+
+@pytest.mark.parametrize("cname", ["smc-bs", "ctc", "pid-joint"])
+def test_batched_rollout_equals_vmapped_rollout(cname):
+    plant = bj.ElasticPlant(P06, 0.0)
+    ctrl = bj.make_controller(cname, PARAMS)
+    gains = _gain_set(ctrl, SHORT, 3)
+    got = eqx.filter_jit(fl.batched_rollout)(plant, ctrl, gains, SHORT, solver=FIXED)
+    want = _vmap_rollout(plant, ctrl, gains, SHORT, (None, 0, None), FIXED)
+    assert np.all(want.failure == 0)
+    _assert_same(got, want)
+
+
+def test_batched_over_plants_and_trajectories_rk4():
+    ctrl = bj.make_controller("smc", PARAMS)
+    plants = bj.stack([bj.ElasticPlant(P06, dm) for dm in (0.0, 0.05, 0.1)])
+    trajs = bj.stack([bj.Quintic((-0.04, 0.025), (x, 0.03), 0.3, 0.4) for x in (0.0, 0.02, 0.04)])
+    g = ctrl.default_gains(10.0, SHORT.start)
+    cfg = bj.SolverConfig(solver="rk4", dt=1e-3)
+    got = eqx.filter_jit(fl.batched_rollout)(plants, ctrl, g, trajs, in_axes=(0, None, 0), solver=cfg)
+    want = _vmap_rollout(plants, ctrl, g, trajs, (0, None, 0), cfg)
+    _assert_same(got, want)
+
+
+def test_failing_member_is_flagged_like_rollout():
+    """ctc with the paper's payload from rest falls into the low singularity; the stable
+    member next to it is untouched, and the failure time is the step's end."""
+    plants = bj.stack([bj.RigidPlant(PARAMS, dm) for dm in (0.0, 0.816)])
+    ctrl = bj.make_controller("ctc", PARAMS)
+    traj = bj.paper_trajectory("T1", horizon=0.6)
+    g = ctrl.default_gains(10.0, traj.start)
+    got = eqx.filter_jit(fl.batched_rollout)(plants, ctrl, g, traj, in_axes=(0, None, None),
+                                             solver=FIXED, start="rest")
+    want = _vmap_rollout(plants, ctrl, g, traj, (0, None, None), FIXED, start="rest")
+    assert want.failure[0] == 0 and want.failure[1] != 0
+    _assert_same(got, want)
+
+
+def test_partial_last_step_and_max_steps():
+    plant = bj.RigidPlant(PARAMS, 0.1)
+    ctrl = bj.make_controller("smc-bs", PARAMS)
+    traj = bj.Quintic((-0.04, 0.025), (0.04, 0.03), move_time=0.3, horizon=0.3455)
+    gains = _gain_set(ctrl, traj, 2)
+    cfg = bj.SolverConfig(solver="rk4", dt=1e-3)
+    got = eqx.filter_jit(fl.batched_rollout)(plant, ctrl, gains, traj, solver=cfg)
+    want = _vmap_rollout(plant, ctrl, gains, traj, (None, 0, None), cfg)
+    _assert_same(got, want)
+    short = bj.SolverConfig(solver="rk4", dt=1e-3, max_steps=100)
+    got = jax.tree.map(np.asarray, eqx.filter_jit(fl.batched_rollout)(plant, ctrl, gains, traj,
+                                                                      solver=short))
+    want = _vmap_rollout(plant, ctrl, gains, traj, (None, 0, None), short)
+    assert np.all(want.failure & 16)
+    np.testing.assert_array_equal(got.failure, want.failure)
+    assert np.all(got.failure & 16)
+    np.testing.assert_allclose(got.t_end, want.t_end, rtol=1e-9)
+
+
+def test_generic_fallback_path_reference():
+    """A Path reference has no fused form: the modular field runs in the same driver."""
+    plant = bj.ElasticPlant(P06, 0.0)
+    ctrl = bj.make_controller("smc-bs", PARAMS)
+    traj = bj.Path(lambda t: jnp.stack([-0.04 + 0.1 * t, 0.025 + 0.01 * t]), horizon=0.3)
+    assert not fl._fusable(plant, ctrl, traj)
+    gains = _gain_set(ctrl, SHORT, 2)
+    got = eqx.filter_jit(fl.batched_rollout)(plant, ctrl, gains, traj, solver=FIXED)
+    want = _vmap_rollout(plant, ctrl, gains, traj, (None, 0, None), FIXED)
+    _assert_same(got, want)
+
+
+def test_adaptive_solver_falls_back_to_vmap():
+    plant = bj.RigidPlant(PARAMS, 0.1)
+    ctrl = bj.make_controller("smc-bs", PARAMS)
+    gains = _gain_set(ctrl, SHORT, 2)
+    cfg = bj.SolverConfig()
+    got = eqx.filter_jit(fl.batched_rollout)(plant, ctrl, gains, SHORT, solver=cfg)
+    want = _vmap_rollout(plant, ctrl, gains, SHORT, (None, 0, None), cfg)
+    _assert_same(got, want, rtol=1e-12)
+
+
+def test_gradients_equal_diffrax_rollout_gradients():
+    plant = bj.ElasticPlant(P06, 0.0)
+    ctrl = bj.make_controller("smc-bs", PARAMS)
+    g = ctrl.default_gains(10.0, SHORT.start)
+    keys = g.KEYS
+
+    def unflat(v):
+        return g.replace(**{k: v[2 * i:2 * i + 2] for i, k in enumerate(keys)})
+
+    v0 = jnp.concatenate([getattr(g, k) for k in keys])
+
+    def fast(v):
+        gb = jax.tree.map(lambda x: x[None], unflat(v))
+        r = fl.batched_rollout(plant, ctrl, gb, SHORT, solver=FIXED)
+        return jnp.sum(r.iae) + 1e-3 * jnp.sum(r.isv)
+
+    def slow(v):
+        r = bj.rollout(plant, ctrl, unflat(v), SHORT, solver=FIXED)
+        return jnp.sum(r.iae) + 1e-3 * jnp.sum(r.isv)
+
+    rev = np.asarray(jax.jit(jax.grad(fast))(v0))
+    fwd = np.asarray(jax.jit(jax.jacfwd(fast))(v0))
+    ref = np.asarray(jax.jit(jax.grad(slow))(v0))
+    scale = np.max(np.abs(ref))
+    np.testing.assert_allclose(rev, ref, rtol=1e-7, atol=1e-9 * scale)
+    np.testing.assert_allclose(fwd, ref, rtol=1e-7, atol=1e-9 * scale)
+
+
+@pytest.mark.slow
+def test_gradients_without_remat():
+    plant = bj.ElasticPlant(P06, 0.0)
+    ctrl = bj.make_controller("smc-bs", PARAMS)
+    g = ctrl.default_gains(10.0, SHORT.start)
+    v0 = jnp.concatenate([getattr(g, k) for k in g.KEYS])
+
+    def J(v, remat):
+        gb = g.replace(**{k: v[None, 2 * i:2 * i + 2] for i, k in enumerate(g.KEYS)})
+        r = fl.batched_rollout(plant, ctrl, gb, SHORT, solver=FIXED, remat=remat)
+        return jnp.sum(r.iae) + 1e-3 * jnp.sum(r.isv)
+
+    a = np.asarray(jax.jit(jax.grad(lambda v: J(v, False)))(v0))
+    b = np.asarray(jax.jit(jax.grad(lambda v: J(v, True)))(v0))
+    np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-14)
+
+
+def test_float32_runs_and_stays_close():
+    plant = bj.ElasticPlant(P06, 0.0)
+    ctrl = bj.make_controller("smc-bs", PARAMS)
+    gains = _gain_set(ctrl, SHORT, 2)
+    cfg = bj.SolverConfig(solver="rk4", dt=1e-3)
+    r32 = jax.tree.map(np.asarray, eqx.filter_jit(fl.batched_rollout)(
+        plant, ctrl, gains, SHORT, solver=cfg, dtype=jnp.float32))
+    r64 = jax.tree.map(np.asarray, eqx.filter_jit(fl.batched_rollout)(plant, ctrl, gains, SHORT,
+                                                                      solver=cfg))
+    assert np.all(r32.failure == 0)
+    np.testing.assert_allclose(r32.isv, r64.isv, rtol=1e-3)
+    np.testing.assert_allclose(r32.iae[:, 0], r64.iae[:, 0], rtol=2e-2)
+
+
+def test_batch_runner_pads_and_reuses_chunks():
+    plant = bj.ElasticPlant(P06, 0.0)
+    ctrl = bj.make_controller("smc-bs", PARAMS)
+    gains = _gain_set(ctrl, SHORT, 5)
+    runner = fl.BatchRunner(ctrl, solver=FIXED, sizes=(1, 4))
+    assert runner.chunk_size(1) == 1 and runner.chunk_size(3) == 4 * len(runner.devices)
+    out = runner(plant, gains, SHORT)  # 5 members: chunks of 4 (x devices), padded
+    want = _vmap_rollout(plant, ctrl, gains, SHORT, (None, 0, None), FIXED)
+    assert out["iae"].shape == (5, 2)
+    np.testing.assert_allclose(out["iae"], want.iae, rtol=1e-9)
+    np.testing.assert_array_equal(out["failure"], want.failure)
+    one = runner(plant, jax.tree.map(lambda x: x[:1], gains), SHORT)
+    np.testing.assert_allclose(one["iae"], want.iae[:1], rtol=1e-9)
+
+
+def test_in_axes_are_checked():
+    ctrl = bj.make_controller("smc-bs", PARAMS)
+    g = ctrl.default_gains(10.0, SHORT.start)
+    with pytest.raises(bj.ConfigError):
+        fl.batched_rollout(bj.RigidPlant(PARAMS), ctrl, g, SHORT, in_axes=(None, None, None),
+                           solver=FIXED)
+    with pytest.raises(bj.ConfigError):
+        fl.batched_rollout(bj.RigidPlant(PARAMS), ctrl, g, SHORT, in_axes=(1, 0, None),
+                           solver=FIXED)

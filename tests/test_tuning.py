@@ -1,0 +1,272 @@
+"""Gain tuning (``biglide tune``): constraint by construction, objective, gradients, resume.
+
+What is checked, and why each check can fail:
+
+* The parameterisation of every controller family (default and strict) maps *any* raw
+  vector, extreme ones included, to gains whose nominal poles satisfy Re p < 0 and
+  |p| <= R (a property test with hypothesis); the pole-placement start round-trips.
+* The objective's gradient (forward mode, and reverse mode in the slow suite) equals
+  central finite differences along random directions; a failed rollout costs a finite
+  penalty with a finite, non-zero gradient that delays the failure.
+* A short tune lowers the objective; a tune interrupted after a checkpoint and resumed
+  continues the same history as one that was never interrupted.
+* The aggregations (mean, smooth max, CVaR) behave as documented; tuned gains read back.
+
+Everything runs on the rigid plant with two scenarios and shares one compiled objective.
+"""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+import biglide_jax as bj
+from biglide_jax import _tuning as tu
+from biglide_jax._tuning_objective import Objective, Scenario, aggregate, parse_scenarios
+from biglide_jax._tuning_param import FAMILIES, Parameterisation
+
+PARAMS = bj.paper_params()
+R = 0.5 * float(PARAMS.omega_r)
+POSES = tuple(sorted({tuple(np.asarray(bj.paper_trajectory(t).start).tolist()) for t in bj.PAPER_TRAJECTORIES}))
+SCEN = (Scenario("T1", 0.816), Scenario("T2", 0.0))
+
+
+def _param(name, **kw):
+    ctrl = bj.make_controller(name, PARAMS)
+    return Parameterisation(name, ctrl, R, poses=POSES, **kw)
+
+
+VARIANTS = [(n, {}) for n in FAMILIES] + [
+    ("smc-bs", dict(strict=True)), ("smc", dict(strict=True)),
+    ("smc-bs", dict(tune_eps=True)), ("smc-bs", dict(strict=True, tune_eps=True)),
+]
+_GAINS = {}
+
+
+def _gains_fn(name, kw):
+    key = (name, tuple(sorted(kw.items())))
+    if key not in _GAINS:
+        par = _param(name, **kw)
+        _GAINS[key] = (par, jax.jit(lambda u: par.gains(u)))
+    return _GAINS[key]
+
+
+# --------------------------------------------------------------------------------------
+# 1. the constraint holds by construction
+# --------------------------------------------------------------------------------------
+@pytest.mark.parametrize("name,kw", VARIANTS, ids=[f"{n}{'-' + '-'.join(k) if k else ''}" for n, k in VARIANTS])
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_parameterisation_always_feasible(name, kw, data):
+    par, fn = _gains_fn(name, kw)
+    u = data.draw(arrays(np.float64, (2, par.n_raw),
+                         elements=st.floats(-60, 60, allow_nan=False, allow_infinity=False)))
+    g = fn(jnp.asarray(u))
+    vals = np.concatenate([np.ravel(v) for v in g.as_dict().values()])
+    assert np.all(np.isfinite(vals)) and np.all(vals >= 0)
+    # the nominal poles as the controllers compute them (at every start pose for PID)
+    for P in par.poses:
+        poles = np.asarray(par.controller.poles(g, jnp.asarray(P)))
+        assert np.all(poles.real < 0), (u, poles)
+        assert np.all(np.abs(poles) <= R * (1 + 1e-7)), (u, poles)
+    if kw.get("strict"):
+        assert par.feasible(g, strict=True), (u, par.poles(g, strict=True))
+    if "eps" in g.KEYS:
+        assert np.all(np.asarray(g.eps) >= (par.eps_floor if kw.get("tune_eps") else 0.05) - 1e-12)
+
+
+@pytest.mark.parametrize("name", FAMILIES)
+def test_pole_placement_round_trips(name):
+    par, fn = _gains_fn(name, {})
+    ctrl = par.controller
+    g0 = par.start_gains(10.0) if name.startswith("pid") else ctrl.default_gains(10.0, jnp.asarray(par.poses[0]))
+    g1 = fn(jnp.asarray(par.raw_from_gains(g0)))
+    assert par.feasible(g1)
+    if name == "pid-op":
+        # the y-axis operational mass varies 12-fold over the start poses: a triple pole for the
+        # lightest is not Hurwitz for the heaviest (needs < 9), so the start is retracted
+        assert not par.feasible(g0)
+        return
+    for k in g0.KEYS:
+        np.testing.assert_allclose(np.asarray(getattr(g1, k)), np.asarray(getattr(g0, k)), rtol=1e-6)
+
+
+def test_strict_start_is_made_feasible():
+    par = _param("smc-bs", strict=True)
+    g0 = par.controller.default_gains(10.0, jnp.asarray(POSES[0]))
+    assert not par.feasible(g0, strict=True)  # gamma/eps = 800 1/s breaks the bound
+    g1 = par.gains(jnp.asarray(par.raw_from_gains(g0)))
+    assert par.feasible(g1, strict=True)
+    np.testing.assert_allclose(np.asarray(g1.k), np.asarray(g0.k), rtol=1e-6)
+
+
+# --------------------------------------------------------------------------------------
+# 2. aggregations and scenarios
+# --------------------------------------------------------------------------------------
+def test_aggregations():
+    J = jnp.array([1.0, 2.0, 3.0, 10.0])
+    assert float(aggregate(J, "mean")) == pytest.approx(4.0)
+    w = float(aggregate(J, "worst", temperature=0.1))
+    assert 10.0 <= w <= 10.0 + 0.1 * np.log(4) + 1e-12
+    assert float(aggregate(J, "cvar", alpha=0.25)) == pytest.approx(10.0)
+    assert float(aggregate(J, "cvar", alpha=0.5)) == pytest.approx(6.5)
+    assert float(aggregate(J, "cvar", alpha=0.375)) == pytest.approx((10 + 0.5 * 3) / 1.5)
+    g = jax.grad(lambda j: aggregate(j, "worst", temperature=0.1))(J)
+    assert np.all(np.isfinite(np.asarray(g))) and float(jnp.sum(g)) == pytest.approx(1.0)
+
+
+def test_parse_scenarios():
+    s = parse_scenarios(None, PARAMS)
+    assert len(s) == 8 and s[1] == Scenario("T1", 0.816)
+    assert parse_scenarios(["T2@0.4", "T1-T2"], PARAMS) == (
+        Scenario("T2", 0.4), Scenario("T1", 0.0), Scenario("T1", 0.816), Scenario("T2", 0.0),
+        Scenario("T2", 0.816))
+    with pytest.raises(bj.ConfigError):
+        parse_scenarios(["T9"], PARAMS)
+    with pytest.raises(bj.ConfigError):
+        parse_scenarios(["T1@-1"], PARAMS)
+
+
+# --------------------------------------------------------------------------------------
+# 3. the objective: gradient against finite differences, failure penalty
+# --------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def problem():
+    cfg = tu.TuneConfig(controller="smc-bs", plant="rigid", scenarios=tuple((s.trajectory, s.dm) for s in SCEN),
+                        steps=6, checkpoint_every=2, grad_mode="forward", lr=0.1)
+    return tu.build_problem(cfg, PARAMS)
+
+
+def test_baseline_scores_one(problem):
+    obj = problem.objective
+    v, J, aux = obj.value_gains(obj.baseline_gains)
+    assert np.all(aux["failure"] == 0)
+    assert v == pytest.approx(1.0, rel=1e-6)  # mean of w IAE/IAE_ref + (1-w) ISV/ISV_ref
+    v2, _, _ = obj.value(problem.raw0, problem.eps_at(0))
+    assert v2 == pytest.approx(1.0, rel=1e-6)
+
+
+def _fd_check(problem, raw, mode, seed, rel):
+    obj, eps = problem.objective, problem.eps_at(0)
+    v, g, J, aux = obj.value_and_grad(raw, eps, mode)
+    rng = np.random.default_rng(seed)
+    d = rng.normal(size=np.shape(raw))
+    d /= np.linalg.norm(d)
+    h = 1e-3
+    vp, _, _ = obj.value(raw + h * d, eps)
+    vm, _, _ = obj.value(raw - h * d, eps)
+    fd = (vp - vm) / (2 * h)
+    an = float(np.sum(g * d))
+    assert np.isfinite(an)
+    assert an == pytest.approx(fd, rel=rel, abs=1e-4 * max(1.0, abs(v))), (an, fd)
+    return v, g
+
+
+def test_gradient_matches_finite_differences(problem):
+    raw = problem.raw0 + np.array([[0.3, -0.2, 0.4], [-0.1, 0.2, -0.3]])
+    for seed in (0, 1):
+        _fd_check(problem, raw, "forward", seed, rel=2e-3)
+
+
+@pytest.mark.slow
+def test_reverse_gradient_matches_finite_differences(problem):
+    raw = problem.raw0 + np.array([[0.3, -0.2, 0.4], [-0.1, 0.2, -0.3]])
+    _fd_check(problem, raw, "reverse", 2, rel=2e-3)
+
+
+def test_failure_penalty_is_finite_and_pushes_back(problem):
+    obj = problem.objective
+    raw = np.array(problem.raw0)
+    raw[1, 2] = -8.0  # gamma_y ~ 0.07 m/s^2: the payload of T1 pulls the robot into the singularity
+    v, g, J, aux = obj.value_and_grad(raw, problem.eps_at(0), "forward")
+    assert aux["failure"][0] != 0 and aux["failure"][1] == 0
+    P = obj.fail_penalty
+    assert P <= J[0] <= P * (1 + obj.survival_weight) and np.isfinite(v)
+    assert np.all(np.isfinite(g)) and np.linalg.norm(g) > 0
+    # the gradient raises gamma_y (delays the fall): a step along -g delays the failure
+    assert g[1, 2] < 0
+    _, _, aux2 = obj.value(raw - 0.5 * g / np.linalg.norm(g), problem.eps_at(0))
+    assert aux2["failure"][0] == 0 or aux2["t_end"][0] > aux["t_end"][0]
+
+
+# --------------------------------------------------------------------------------------
+# 4. a short tune lowers the objective; resume continues the same history
+# --------------------------------------------------------------------------------------
+_COMPARE = ("objective", "iae_term", "isv_term", "k_x", "k_y", "beta_x", "beta_y", "gamma_x", "gamma_y")
+
+
+def test_short_tune_lowers_objective_and_resumes(problem, tmp_path):
+    full = tu.optimise(problem, out_dir=tmp_path / "full", progress=False, measure=False)
+    hist = full["history"]
+    assert len(hist) == 6 and hist[0]["objective"] == pytest.approx(1.0, rel=1e-6)
+    assert min(r["objective"] for r in hist[1:]) < 0.95 * hist[0]["objective"]
+    assert hist[-1]["objective"] < hist[0]["objective"]
+
+    # interrupted after step index 2 (the checkpoint holds steps 0-1), then resumed
+    def stop(k, row):
+        if k == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        tu.optimise(problem, out_dir=tmp_path / "cut", progress=False, measure=False, callback=stop)
+    again = tu.optimise(problem, out_dir=tmp_path / "cut", progress=False, measure=False)
+    assert again["resumed_at"] == 2
+    assert len(again["history"]) == len(hist)
+    for a, b in zip(again["history"], hist):
+        for k in _COMPARE:
+            assert a[k] == pytest.approx(b[k], rel=1e-9, abs=1e-12), (k, a["step"])
+    np.testing.assert_allclose(again["raw"], full["raw"], rtol=1e-9)
+    # the checkpoint of another configuration is refused
+    other = tu.Problem(problem.config.__class__(**{**problem.config.__dict__, "lr": 0.05}),
+                       problem.params, problem.scenarios, problem.param, problem.objective,
+                       problem.raw0, problem.radius)
+    with pytest.raises(bj.ConfigError):
+        tu.optimise(other, out_dir=tmp_path / "cut", progress=False, measure=False)
+
+
+def test_tuned_gains_from_dir(tmp_path):
+    d = tmp_path / "smc-bs-rigid"
+    d.mkdir()
+    (d / "gains.json").write_text(json.dumps({"k": [12.0, 11.0], "beta": [10.0, 9.0],
+                                              "gamma": [90.0, 80.0], "eps": [0.05, 0.05]}))
+    (d / "result.json").write_text(json.dumps({"controller": "smc-bs", "plant": "rigid"}))
+    out = tu.tuned_gains_from_dir(tmp_path)
+    assert set(out) == {"smc-bs"} and isinstance(out["smc-bs"], bj.SMCBSGains)
+    np.testing.assert_allclose(np.asarray(out["smc-bs"].gamma), [90.0, 80.0])
+    assert tu.tuned_gains_from_dir(d, as_dict=True)["smc-bs"]["k"] == [12.0, 11.0]
+    with pytest.raises(bj.ConfigError):
+        tu.tuned_gains_from_dir(tmp_path / "missing")
+
+
+def test_config_is_validated():
+    with pytest.raises(bj.ConfigError):
+        tu.TuneConfig(controller="nope").check()
+    with pytest.raises(bj.ConfigError):
+        tu.TuneConfig(objective="median").check()
+    with pytest.raises(bj.ConfigError):
+        tu.TuneConfig(tune_eps=True, eps_final=0.02).check()
+    with pytest.raises(bj.ConfigError):
+        tu.TuneConfig(eps_final=0.001).check()  # below the floor
+
+
+@pytest.mark.slow
+def test_cli_tune_writes_outputs(tmp_path, capsys):
+    out = tmp_path / "t"
+    rc = tu.main(["tune", "--controller", "smc-bs", "--plant", "rigid", "--steps", "3",
+                  "--scenarios", "T2@0.816", "--out", str(out), "--json", "--no-progress",
+                  "--grad-mode", "forward", "--capacity-iters", "1", "--no-exact"])
+    assert rc == 0
+    last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    for k in ("gains", "baseline_gains", "objective", "baseline_objective", "rollouts", "poles"):
+        assert k in last
+    assert set(json.loads((out / "gains.json").read_text())) == {"k", "beta", "gamma", "eps"}
+    for f in ("history.csv", "convergence.png", "report.md", "result.json"):
+        assert (out / f).is_file()
+    assert len(tu.read_history(out / "history.csv")) == 3

@@ -1,0 +1,136 @@
+#!/usr/bin/env python
+"""Gradient tuner against CMA-ES and random search at the same rollout budget.
+
+    python tuning/compare.py --controller smc-bs --plant elastic --budget 1600 --seeds 3
+
+All three minimise the same objective (``biglide tune``'s defaults: mean over T1-T4 x
+dm in {0, 0.816} of the baseline-normalised IAE/ISV, failure penalty) over the same
+constrained parameterisation, each rollout counted (a gradient counts as the rollouts
+it differentiates). Writes into ``--out`` (default ``results/compare/CONTROLLER-PLANT``):
+``trace.csv`` (method, seed, rollouts, objective, best so far), ``compare.png``
+(best objective against rollouts), ``table.md`` (the table of ``tuning/README.md``) and
+``summary.json``. The last stdout line is the summary as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+
+import baselines  # noqa: E402
+
+import biglide_jax as bj  # noqa: E402
+from biglide_jax import _tuning as tu  # noqa: E402
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--controller", default="smc-bs")
+    ap.add_argument("--plant", default="elastic", choices=["elastic", "rigid"])
+    ap.add_argument("--budget", type=int, default=tu.DEFAULT_STEPS * 8,
+                    help="rollouts per method and seed (default: the tuner's 200 steps x 8 scenarios)")
+    ap.add_argument("--seeds", type=int, default=3, help="seeds of CMA-ES and random search (default 3)")
+    ap.add_argument("--sigma0", type=float, default=baselines.CMA_SIGMA0,
+                    help=f"CMA-ES initial step in raw units (default {baselines.CMA_SIGMA0:g})")
+    ap.add_argument("--grad-mode", default="forward", choices=["forward", "reverse"],
+                    help="gradient mode of the tuner (default forward, the measured faster one)")
+    ap.add_argument("--strict", action="store_true")
+    ap.add_argument("--params", help="parameter overrides (TOML/JSON)")
+    ap.add_argument("--out")
+    args = ap.parse_args(argv)
+
+    params = bj.load_params(args.params) if args.params else bj.paper_params()
+    out = pathlib.Path(args.out or f"results/compare/{args.controller}-{args.plant}")
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = tu.TuneConfig(controller=args.controller, plant=args.plant, grad_mode=args.grad_mode,
+                        strict=args.strict, steps=max(args.budget // 8, 1))
+    t0 = time.perf_counter()
+    problem = tu.build_problem(cfg, params)
+    n = problem.objective.n
+    base_val, _, _ = problem.objective.value_gains(problem.objective.baseline_gains)
+    runs = [baselines.gradient(problem, args.budget)]
+    print(f"gradient: best {runs[-1]['best']:.6g} in {runs[-1]['seconds']:.0f} s", file=sys.stderr)
+    for seed in range(args.seeds):
+        runs.append(baselines.cma_es(problem, args.budget, sigma0=args.sigma0, seed=seed))
+        print(f"cma-es seed {seed}: best {runs[-1]['best']:.6g} in {runs[-1]['seconds']:.0f} s", file=sys.stderr)
+        runs.append(baselines.random_search(problem, args.budget, seed=seed))
+        print(f"random seed {seed}: best {runs[-1]['best']:.6g} in {runs[-1]['seconds']:.0f} s", file=sys.stderr)
+    # stability of each best point (evaluated once more, outside the budgets)
+    for r in runs:
+        _, J, aux = problem.objective.value(r["raw"], problem.final_eps)
+        ok = aux["failure"] == 0
+        r["stable"] = int(np.sum(ok))
+        r["criteria_part"] = float(np.sum(np.where(ok, J, 0.0)) / n)  # the stable scenarios' share
+        r["gains"] = problem.gains(r["raw"]).as_dict()
+
+    with open(out / "trace.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["method", "seed", "rollouts", "objective", "best"])
+        for r in runs:
+            for t in r["trace"]:
+                w.writerow([r["method"], r.get("seed", ""), t["rollouts"], repr(t["objective"]), repr(t["best"])])
+
+    from biglide_jax._plotting import plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    colors = {"gradient": "C0", "cma-es": "C1", "random": "C2"}
+    drawn = set()
+    for r in runs:
+        xs = [t["rollouts"] for t in r["trace"]]
+        ys = [t["best"] for t in r["trace"]]
+        lab = r["method"] if r["method"] not in drawn else None
+        drawn.add(r["method"])
+        ax.plot(xs, ys, color=colors[r["method"]], lw=2 if r["method"] == "gradient" else 1, alpha=0.9, label=lab)
+    ax.axhline(base_val, color="k", ls=":", lw=1, label="pole-placement baseline")
+    ax.set_yscale("log")
+    ax.set(xlabel="rollouts (a gradient counts as the rollouts it differentiates)",
+           ylabel="best objective so far",
+           title=f"{args.controller}, {args.plant} plant: same objective, constraint and budget")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "compare.png", dpi=110)
+    plt.close(fig)
+
+    def agg(method):
+        sel = [r for r in runs if r["method"] == method]
+        b = [r["best"] for r in sel]
+        return dict(best=min(b), median=float(np.median(b)), worst=max(b),
+                    stable=[r["stable"] for r in sel], criteria_part=[r["criteria_part"] for r in sel], seconds=float(np.mean([r["seconds"] for r in sel])),
+                    runs=len(sel))
+
+    summary = dict(controller=args.controller, plant=args.plant, budget=args.budget, scenarios=n,
+                   baseline_objective=base_val, methods={m: agg(m) for m in ("gradient", "cma-es", "random")},
+                   gradient_gains=runs[0]["gains"], seconds=time.perf_counter() - t0,
+                   grad_mode=args.grad_mode, seeds=args.seeds)
+    g = summary["methods"]["gradient"]["best"]
+    summary["gradient_wins"] = all(g < summary["methods"][m]["best"] for m in ("cma-es", "random"))
+    rows = [f"| {args.controller} | {args.plant} | {args.budget} | {base_val:.4g} | "
+            + " | ".join(
+                (f"{summary['methods'][m]['best']:.4g}" if m == "gradient" else
+                 f"{summary['methods'][m]['median']:.4g} (best {summary['methods'][m]['best']:.4g})")
+                + f" [{'/'.join(map(str, summary['methods'][m]['stable']))} of {n} stable; criteria "
+                + "/".join(f"{v:.3g}" for v in summary['methods'][m]['criteria_part']) + "]"
+                for m in ("gradient", "cma-es", "random"))
+            + f" | {'yes' if summary['gradient_wins'] else 'no'} |"]
+    header = ("| controller | plant | rollouts | baseline | gradient | CMA-ES: median of seeds (best) | "
+              "random search: median (best) | gradient lowest |\n|---|---|---|---|---|---|---|---|")
+    (out / "table.md").write_text(header + "\n" + "\n".join(rows) + "\n")
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(header)
+    print("\n".join(rows))
+    print(json.dumps(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
