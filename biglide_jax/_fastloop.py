@@ -117,18 +117,6 @@ def _unstack(x):
     return [r.reshape(r.shape[1:]) for r in jax.lax.split(x, (1,) * x.shape[0], axis=0)]
 
 
-@jax.custom_jvp
-def _rsqrt(x):
-    return jax.lax.rsqrt(x)
-
-
-@_rsqrt.defjvp
-def _rsqrt_jvp(primals, tangents):
-    # d x^(-1/2) = -x^(-3/2) / 2 dx, from the result (lax's own rule divides by x)
-    r = jax.lax.rsqrt(primals[0])
-    return r, -0.5 * r * r * r * tangents[0]
-
-
 def _group(fn, args):
     """``fn`` applied to several arrays in one elementwise pass (one XLA kernel)."""
     return _unstack(fn(jnp.stack(jnp.broadcast_arrays(*args))))
@@ -246,7 +234,7 @@ class _Fused(eqx.Module):
         mdp = pc["md"]
         Q = _det_poly(mdp, y, rp)
         group += [Q * Q]
-        it = iter(_group(_rsqrt, group))
+        it = iter(_group(jax.lax.rsqrt, group))
         iCp = next(it)
         iyp = next(it)
         Cp = rp * iCp

@@ -25,6 +25,7 @@ import time
 import numpy as np
 
 from ._errors import ConfigError
+from ._json import jsonable as _jsonable
 from ._params import PARAM_NAMES, Params, paper_params
 
 DEFAULT_CONFIG = {
@@ -245,18 +246,6 @@ def run_sweep(controller: str, out_dir, *, samples: int, seed: int = 0, gains: d
     (out / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2))
     figures(results, out)
     return summary
-
-
-def _jsonable(obj):
-    if isinstance(obj, dict):
-        return {k: _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, (float, np.floating)):
-        return float(obj) if math.isfinite(obj) else None
-    if isinstance(obj, np.integer):
-        return int(obj)
-    return obj
 
 
 QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)

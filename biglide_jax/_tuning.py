@@ -39,6 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._json import jsonable as _clean
 from ._batch import criteria_rows, run_batch
 from ._closedloop import SolverConfig
 from ._controllers import CONTROLLERS, DEFAULT_OMEGA, controller_class, make_controller
@@ -1021,24 +1022,6 @@ def tuned_gains_from_dir(path, plant: str | None = None, *, as_dict: bool = Fals
 
 
 # =========================================================================== CLI
-def _clean(obj):
-    if isinstance(obj, dict):
-        return {str(k): _clean(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_clean(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _clean(obj.tolist())
-    if isinstance(obj, (np.floating, float)):
-        return float(obj) if math.isfinite(obj) else None
-    if isinstance(obj, (np.integer,)):
-        return int(obj)
-    if isinstance(obj, (np.bool_,)):
-        return bool(obj)
-    if isinstance(obj, complex):
-        return [obj.real, obj.imag]
-    return obj
-
-
 def _num(text):
     import argparse
 

@@ -12,6 +12,8 @@ import math
 import pathlib
 import sys
 
+from ._json import jsonable as _clean
+
 EPILOG_POSE = "Negative numbers need '=': --pose=-0.02,0.04 (argparse reads '-0.02' as an option otherwise)."
 
 
@@ -33,27 +35,6 @@ def _number(text: str):
     if not math.isfinite(v):
         raise argparse.ArgumentTypeError(f"{text!r} must be finite")
     return v
-
-
-def _clean(obj):
-    """JSON-safe: non-finite floats become null, arrays lists."""
-    import numpy as np
-
-    if isinstance(obj, dict):
-        return {k: _clean(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_clean(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _clean(obj.tolist())
-    if isinstance(obj, (np.floating, float)):
-        return float(obj) if math.isfinite(obj) else None
-    if isinstance(obj, (np.integer,)):
-        return int(obj)
-    if isinstance(obj, (np.bool_,)):
-        return bool(obj)
-    if isinstance(obj, complex):
-        return [obj.real, obj.imag]
-    return obj
 
 
 def _load_params(args):
