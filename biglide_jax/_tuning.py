@@ -1143,29 +1143,3 @@ def cmd_tune(args) -> int:
                 "timings", "seconds", "scenario_costs", "comparison")
         print(json.dumps(_clean({k: res.get(k) for k in keep})))
     return 0
-
-
-def main(argv=None) -> int:
-    """Stand-alone entry (``python -m biglide_jax._tuning``) until ``biglide tune`` is wired."""
-    import argparse
-
-    import biglide_jax as bj
-
-    parser = argparse.ArgumentParser(prog="biglide")
-    sub = parser.add_subparsers(dest="command", required=True)
-    common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("--params", metavar="FILE", help="TOML or JSON parameter overrides")
-    add_parser(sub, parents=[common])
-    args = parser.parse_args(argv)
-    try:
-        return args.func(args)
-    except bj.BiglideError as err:
-        print(f"biglide {args.command}: error: {err}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"biglide {args.command}: interrupted (resume with the same command)", file=sys.stderr)
-        return 130
-
-
-if __name__ == "__main__":
-    sys.exit(main())
