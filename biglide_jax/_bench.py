@@ -339,13 +339,14 @@ def w_memory(cfg):
     _, _, plant, ctrl, traj, gains = problem(cfg["b_t"])
     n = cfg["batch"]
     runner = BatchRunner(ctrl, solver=_solver(cfg["method"]))
-    gb = gain_batch(gains, n)
-    runner(plant, gb, traj)  # compile and run once: caches, pools, code all in place
-    compiled = runner.compile(plant, gb, traj, n)
+    chunk = runner.chunk_size(n)
+    small = gain_batch(gains, chunk)
+    runner(plant, small, traj)  # one chunk: compiled code, runtime and pools in place
+    compiled = runner.compile(plant, small, traj, chunk)
     ma = compiled.memory_analysis()
     xla = {k: int(getattr(ma, k, 0) or 0) for k in ("temp_size_in_bytes", "argument_size_in_bytes",
                                                      "output_size_in_bytes", "generated_code_size_in_bytes")}
-    del gb
+    del small
     import gc
 
     gc.collect()
@@ -749,7 +750,7 @@ def report(res) -> str:
     mem = res["memory"]
     L.append(f"### (f) Peak memory, batch {mem['batch']}, metrics only\n")
     x = mem["xla_chunk"]
-    L.append(f"Resident set size before {mem['rss_before_kib'] / 1024:.0f} MiB (runtime, compiled code), "
+    L.append(f"Resident set size after one chunk has run (runtime, compiled code) {mem['rss_before_kib'] / 1024:.0f} MiB, "
              f"peak during the batch {mem['rss_peak_kib'] / 1024:.0f} MiB: **{mem['bytes_per_rollout']:.0f} "
              f"bytes per rollout** added (target <= 1024: {'met' if mem['bytes_per_rollout'] <= 1024 else 'NOT met'}). "
              f"XLA's buffers for one chunk of {mem['chunk']} members: temporaries "

@@ -390,7 +390,8 @@ def optimise(problem: Problem, *, out_dir=None, resume: bool = True, progress: b
             dt = time.perf_counter() - t0
             gains = problem.param.gains(raw, eps)
             row = dict(step=k, objective=val, **_terms(problem, J, aux), lr=float(lr_fn(k)),
-                       grad_norm=float(np.linalg.norm(grad)), rollouts=obj.rollouts,
+                       grad_norm=float(np.linalg.norm(grad)), nonfinite_zeroed=obj.nonfinite_grad_entries,
+                       rollouts=obj.rollouts,
                        wall_s=round(elapsed0 + time.perf_counter() - t_run, 3), step_s=round(dt, 4),
                        **_gain_columns(gains))
             state["history"].append(row)
@@ -654,7 +655,8 @@ def write_history(path, history: Sequence[dict]):
 def read_history(path) -> list[dict]:
     with open(path) as fh:
         rows = list(csv.DictReader(fh))
-    return [{k: float(v) if k not in ("step", "stable", "rollouts") else int(float(v)) for k, v in r.items()}
+    ints = ("step", "stable", "rollouts", "nonfinite_zeroed")
+    return [{k: float(v) if k not in ints else int(float(v)) for k, v in r.items()}
             for r in rows]
 
 
@@ -1143,3 +1145,29 @@ def cmd_tune(args) -> int:
                 "timings", "seconds", "scenario_costs", "comparison")
         print(json.dumps(_clean({k: res.get(k) for k in keep})))
     return 0
+
+
+def main(argv=None) -> int:
+    """Stand-alone entry (``python -m biglide_jax._tuning tune ...``) until ``biglide tune`` is wired."""
+    import argparse
+
+    import biglide_jax as bj
+
+    parser = argparse.ArgumentParser(prog="biglide")
+    sub = parser.add_subparsers(dest="command", required=True)
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--params", metavar="FILE", help="TOML or JSON parameter overrides")
+    add_parser(sub, parents=[common])
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except bj.BiglideError as err:
+        print(f"biglide {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"biglide {args.command}: interrupted (run the same command again to resume)", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -220,6 +220,7 @@ class Objective:
         self._plants_st = stack(self.plants)
         self._trajs_st = stack(self.trajs)
         self.rollouts = 0  # every rollout this objective simulated (gradients included)
+        self.nonfinite_grad_entries = 0  # gradient entries zeroed for being NaN / inf
         self.references = references if references is not None else self._references()
         self._set_scales()
         self._build()
@@ -351,7 +352,9 @@ class Objective:
             raise ConfigError(f"unknown gradient mode {mode!r}; allowed: forward, reverse")
         self.rollouts += self.n
         jac = np.asarray(jac).reshape(self.n, -1)
-        jac = np.where(np.isfinite(jac), jac, 0.0)
+        bad = ~np.isfinite(jac)
+        self.nonfinite_grad_entries += int(bad.sum())
+        jac = np.where(bad, 0.0, jac)
         norms = np.linalg.norm(jac, axis=1, keepdims=True)
         jac = jac * np.minimum(1.0, self.fail_penalty / np.maximum(norms, 1e-300))
         J = np.asarray(J)

@@ -92,8 +92,11 @@ def quad_sum_max(r, R):
     """
     q = r * (1.0 - r)
     disc = R * R - 4.0 * q * (R * R + 1.0)
-    a1 = 2.0 * (R * R + 1.0) / (R + jnp.sqrt(jnp.maximum(disc, 0.0)))
-    a1 = jnp.where(disc >= 0.0, a1, jnp.inf)
+    # the square root of a safe argument: with sqrt(max(disc, 0)) reverse mode sends a zero
+    # cotangent through sqrt'(0) = inf on the unselected branch and makes the gradient NaN
+    real = disc > 0.0
+    a1 = 2.0 * (R * R + 1.0) / (R + jnp.sqrt(jnp.where(real, disc, 1.0)))
+    a1 = jnp.where(real, a1, jnp.inf)
     ab = jnp.sqrt((R * R - 1.0) / q)
     return jnp.minimum(a1, ab)
 

@@ -82,6 +82,25 @@ def test_parameterisation_always_feasible(name, kw, data):
         assert np.all(np.asarray(g.eps) >= (par.eps_floor if kw.get("tune_eps") else 0.05) - 1e-12)
 
 
+@pytest.mark.parametrize("name,kw", VARIANTS, ids=[f"{n}{'-' + '-'.join(k) if k else ''}" for n, k in VARIANTS])
+def test_parameterisation_gradients_finite_and_equal(name, kw):
+    """Reverse and forward mode agree and are finite (a where-NaN in the map once zeroed a
+    gradient component in reverse mode only)."""
+    par, _ = _gains_fn(name, kw)
+    rng = np.random.default_rng(3)
+    w = None
+
+    def f(u):
+        vals = jnp.concatenate([jnp.ravel(v) for v in jax.tree.leaves(par.gains(u))])
+        return jnp.sum(jnp.log1p(vals) * jnp.arange(1, vals.size + 1))
+
+    for u in (np.zeros((2, par.n_raw)), rng.normal(size=(2, par.n_raw)) * 3, np.full((2, par.n_raw), 6.0)):
+        gr = np.asarray(jax.grad(f)(jnp.asarray(u)))
+        gf = np.asarray(jax.jacfwd(f)(jnp.asarray(u)))
+        assert np.all(np.isfinite(gr)) and np.all(np.isfinite(gf))
+        np.testing.assert_allclose(gr, gf, rtol=1e-9, atol=1e-12)
+
+
 @pytest.mark.parametrize("name", FAMILIES)
 def test_pole_placement_round_trips(name):
     par, fn = _gains_fn(name, {})
@@ -173,12 +192,14 @@ def test_gradient_matches_finite_differences(problem):
     raw = problem.raw0 + np.array([[0.3, -0.2, 0.4], [-0.1, 0.2, -0.3]])
     for seed in (0, 1):
         _fd_check(problem, raw, "forward", seed, rel=2e-3)
+    assert problem.objective.nonfinite_grad_entries == 0
 
 
 @pytest.mark.slow
 def test_reverse_gradient_matches_finite_differences(problem):
     raw = problem.raw0 + np.array([[0.3, -0.2, 0.4], [-0.1, 0.2, -0.3]])
     _fd_check(problem, raw, "reverse", 2, rel=2e-3)
+    assert problem.objective.nonfinite_grad_entries == 0
 
 
 def test_failure_penalty_is_finite_and_pushes_back(problem):
@@ -190,6 +211,7 @@ def test_failure_penalty_is_finite_and_pushes_back(problem):
     P = obj.fail_penalty
     assert P <= J[0] <= P * (1 + obj.survival_weight) and np.isfinite(v)
     assert np.all(np.isfinite(g)) and np.linalg.norm(g) > 0
+    assert obj.nonfinite_grad_entries == 0  # finite by itself, not by the sanitiser
     # the gradient raises gamma_y (delays the fall): a step along -g delays the failure
     assert g[1, 2] < 0
     _, _, aux2 = obj.value(raw - 0.5 * g / np.linalg.norm(g), problem.eps_at(0))
