@@ -281,7 +281,9 @@ def test_config_is_validated():
 @pytest.mark.slow
 def test_cli_tune_writes_outputs(tmp_path, capsys):
     out = tmp_path / "t"
-    rc = tu.main(["tune", "--controller", "smc-bs", "--plant", "rigid", "--steps", "3",
+    from biglide_jax.cli import main as cli_main
+
+    rc = cli_main(["tune", "--controller", "smc-bs", "--plant", "rigid", "--steps", "3",
                   "--scenarios", "T2@0.816", "--out", str(out), "--json", "--no-progress",
                   "--grad-mode", "forward", "--capacity-iters", "1", "--no-exact"])
     assert rc == 0

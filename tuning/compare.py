@@ -116,8 +116,8 @@ def main(argv=None):
     summary["gradient_wins"] = all(g < summary["methods"][m]["best"] for m in ("cma-es", "random"))
     rows = [f"| {args.controller} | {args.plant} | {args.budget} | {base_val:.4g} | "
             + " | ".join(
-                (f"{summary['methods'][m]['best']:.4g}" if m == "gradient" else
-                 f"{summary['methods'][m]['median']:.4g} (best {summary['methods'][m]['best']:.4g})")
+                (f"{summary['methods'][m]['best']:.6g}" if m == "gradient" else
+                 f"{summary['methods'][m]['median']:.6g} (best {summary['methods'][m]['best']:.6g})")
                 + f" [{'/'.join(map(str, summary['methods'][m]['stable']))} of {n} stable; criteria "
                 + "/".join(f"{v:.3g}" for v in summary['methods'][m]['criteria_part']) + "]"
                 for m in ("gradient", "cma-es", "random"))

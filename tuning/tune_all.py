@@ -4,7 +4,7 @@ the elastic and the rigid plant) into ``results/tune/<config name>/``.
 
     python tuning/tune_all.py                      # all configs, default options
     python tuning/tune_all.py configs/smc-bs-rigid.json --steps 100
-    biglide reproduce --tuned results/tune          # adds them to the paper's comparison
+    biglide reproduce --tuned results/tune          # (once wired) adds them to the paper's comparison
 
 A config is a JSON object of ``biglide_jax._tuning.TuneConfig`` fields (``controller``,
 ``plant``, ``steps``, ``objective``, ``strict``, ...); anything not given takes the
