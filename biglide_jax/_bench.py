@@ -571,7 +571,7 @@ def run_all(*, quick: bool = False, reps: int = 3, scipy_runs: int = 3, c_reps: 
                            dtype="float32"), xla_flags=flags)
     best_fast = _best_fast(res)
     log("[bench] gradients ...")
-    res["grad"], _ = run_worker("grad", dict(cfg, methods=[best_fast["method"], default],
+    res["grad"], _ = run_worker("grad", dict(cfg, methods=[f for f in fast] + [default],
                                              batches=[1] if quick else [1, 256], reps=reps),
                                 xla_flags=flags)
     log("[bench] start-up ...")

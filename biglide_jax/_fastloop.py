@@ -454,9 +454,12 @@ def batched_rollout(plant, controller, gains, trajectory, *, in_axes=(None, 0, N
     ``in_axes``: for each of ``(plant, gains, trajectory)``, 0 (stacked with a leading
     batch axis, e.g. by :func:`~biglide_jax.stack`) or ``None`` (shared by every member);
     the controller is always shared. ``solver`` must have a fixed step ``dt`` for the fast
-    path; an adaptive one (``dt=None``) falls back to ``jax.vmap(rollout)``. ``dtype``
+    path (the default, Tsit5 with 2 ms steps, meets 1e-3 on the criteria of smc-bs / T1;
+    halve ``dt`` to check another case); an adaptive one (``dt=None``) falls back to
+    ``jax.vmap(rollout)``. ``dtype``
     ``jnp.float32`` integrates in single precision (the equilibrium start is solved in the
-    default precision first); ``remat`` recomputes each step in reverse-mode AD instead of
+    default precision first; twice as fast, but on smc-bs / T1 IAE_y is then off by about
+    1 %: check it is accurate enough for the use); ``remat`` recomputes each step in reverse-mode AD instead of
     storing its intermediates (memory O(steps x state) per member).
 
     Returns a :class:`~biglide_jax.Rollout` whose arrays have a leading batch axis.
@@ -586,18 +589,30 @@ def _integrate(plant, controller, gains, trajectory, x0, c0, flag0, axes, solver
 # --------------------------------------------------------------------------------------
 
 
-def cpu_xla_flags(devices: int | None = None, vector_width: int | None = 512) -> str:
+def _has_avx512() -> bool:
+    try:
+        with open("/proc/cpuinfo") as f:
+            return " avx512f" in f.read()
+    except OSError:
+        return False
+
+
+def cpu_xla_flags(devices: int | None = None, vector_width: int | str | None = "auto") -> str:
     """``XLA_FLAGS`` that let one process use every core of a CPU (set before JAX starts).
 
     ``--xla_force_host_platform_device_count`` makes each core a JAX device, over which
-    :class:`BatchRunner` shards the batch; ``--xla_cpu_prefer_vector_width=512`` lets XLA
-    use the full AVX-512 registers where the CPU has them (measured: 1.27x on the fused
-    loop). Returns the flags to put in the environment of a new process.
+    :class:`BatchRunner` shards the batch (measured on 2 cores: 1.9-2.0x at batch >= 1024,
+    but slower below about 100 members, where XLA's per-kernel cost dominates and doubles
+    with two devices); ``--xla_cpu_prefer_vector_width=512`` lets XLA use the full AVX-512
+    registers (1.27x on the fused loop), added by ``"auto"`` where the CPU has AVX-512.
+    Returns the flags to put in the environment (``XLA_FLAGS``) of a new process.
     """
     import os
 
-    n = os.cpu_count() or 1 if devices is None else int(devices)
+    n = (os.cpu_count() or 1) if devices is None else int(devices)
     flags = [f"--xla_force_host_platform_device_count={n}"]
+    if vector_width == "auto":
+        vector_width = 512 if _has_avx512() else None
     if vector_width:
         flags.append(f"--xla_cpu_prefer_vector_width={int(vector_width)}")
     return " ".join(flags)
