@@ -37,3 +37,4 @@ from ._simulate import PLANTS, SimResult, make_gains, make_plant, make_trajector
 from ._eval import GainTable, evaluate, parse_gain_table, read_table as read_gain_table
 from ._sweep import DEFAULT_CONFIG as SWEEP_DEFAULTS, load_config as load_sweep_config, run_sweep
 from ._reproduce import reproduce
+from ._tuning import TuneConfig, run_tune, tuned_gains_from_dir

@@ -12,6 +12,12 @@ import numpy as np  # noqa: E402
 COLORS = {"pid-joint": "C0", "pid-op": "C1", "ctc": "C2", "smc": "C3", "smc-bs": "C4"}
 
 
+def _style(name: str) -> dict:
+    """A tuned controller (``NAME-tuned``) keeps its baseline's colour, dashed / lighter."""
+    base = name.removesuffix("-tuned")
+    return dict(color=COLORS.get(base), tuned=base != name)
+
+
 def _finite(ts, *arrays):
     mask = np.isfinite(ts)
     return (ts[mask],) + tuple(a[mask] for a in arrays)
@@ -29,14 +35,15 @@ def response_figure(series: dict, title: str, path):
     for name, s in series.items():
         ts, P, P_ref, F = _finite(s["ts"], s["P"], s["P_ref"], s["force"])
         label = name if not s.get("failure") else f"{name} (fails: {s['failure']})"
-        c = COLORS.get(name)
+        st = _style(name)
+        kw = dict(color=st["color"], ls=":" if st["tuned"] else "-")
         if not ref_drawn and len(ts):
             ax_xy.plot(P_ref[:, 0] * 1e3, P_ref[:, 1] * 1e3, "k--", lw=2, label="set point")
             ref_drawn = True
-        ax_xy.plot(P[:, 0] * 1e3, P[:, 1] * 1e3, color=c, label=label)
-        ax_err.semilogy(ts, np.maximum(np.linalg.norm(P_ref - P, axis=1) * 1e3, 1e-9), color=c, label=name)
-        ax_f1.plot(ts, F[:, 0], color=c, label=name)
-        ax_f2.plot(ts, F[:, 1], color=c, label=name)
+        ax_xy.plot(P[:, 0] * 1e3, P[:, 1] * 1e3, label=label, **kw)
+        ax_err.semilogy(ts, np.maximum(np.linalg.norm(P_ref - P, axis=1) * 1e3, 1e-9), label=name, **kw)
+        ax_f1.plot(ts, F[:, 0], label=name, **kw)
+        ax_f2.plot(ts, F[:, 1], label=name, **kw)
     ax_xy.set(xlabel="x (mm)", ylabel="y (mm)", title="(a) response in the (x, y) plane")
     ax_err.set(xlabel="t (s)", ylabel="|P_d - P| (mm)", title="(b) tracking error")
     ax_f1.set(xlabel="t (s)", ylabel="Gamma_1 (N)", title="(c) actuator 1 force")
@@ -70,10 +77,12 @@ def criteria_bars(rows: list[dict], dm: float, title: str, path):
             for i, t in enumerate(trajs):
                 r = next(r for r in sel if r["controller"] == c and r["trajectory"] == t)
                 x = i + (j - (len(ctrls) - 1) / 2) * width
+                st = _style(c)
                 if np.isfinite(r[key]):
-                    ax.bar(x, max(r[key], bottom), width, color=COLORS.get(c), label=c if i == 0 else None)
+                    ax.bar(x, max(r[key], bottom), width, color=st["color"], label=c if i == 0 else None,
+                           alpha=0.5 if st["tuned"] else 1.0, edgecolor="k" if st["tuned"] else None)
                 else:
-                    ax.bar(x, top, width, color="white", edgecolor=COLORS.get(c), hatch="//",
+                    ax.bar(x, top, width, color="white", edgecolor=st["color"], hatch="//",
                            label=c if i == 0 else None)
                     ax.text(x, bottom * 1.2, "fail", rotation=90, fontsize=6, ha="center")
         ax.set_yscale("log")

@@ -64,32 +64,40 @@ def study(params, kind, controllers, trajectories, dms, *, measurement="link", g
 
 
 def payload_capacity(params, kind, name, *, dm_max, iters=6, measurement="link",
-                     omega=DEFAULT_OMEGA, progress=None):
+                     omega=DEFAULT_OMEGA, progress=None, gains=None, sign="tanh",
+                     solver=SolverConfig(), counter=None):
     """Per trajectory, the largest dm in [0, dm_max] tracked stably (-1: unstable at 0).
 
-    Batched trisection: each round evaluates two interior points for all four
-    trajectories in one chunk, shrinking each bracket threefold. Assumes stability is
-    monotone in the payload, which the report's per-trajectory curves let one check.
+    ``gains`` maps trajectory names to gain sets (default: pole placement at ``omega`` for
+    each of T1-T4, at its start pose); ``counter[0]``, if given, counts the rollouts.
+    Batched trisection: each round evaluates two interior points for all trajectories in
+    one batch, shrinking each bracket threefold. Assumes stability is monotone in the
+    payload, which the report's per-trajectory curves let one check.
     """
-    ctrl = make_controller(name, params)
-    names = list(PAPER_TRAJECTORIES)
+    ctrl = make_controller(name, params, sign)
+    if gains is None:
+        gains = {t: ctrl.default_gains(omega, paper_trajectory(t).start) for t in PAPER_TRAJECTORIES}
+    names = list(gains)
     trajs = [paper_trajectory(t) for t in names]
-    gains = [ctrl.default_gains(omega, tr.start) for tr in trajs]
+    g = [gains[t] for t in names]
+    n = len(names)
 
     def stable(dms):
         plants = [make_plant(params, kind, d, measurement=measurement) for d in dms]
-        out = run_batch(plants, ctrl, gains + gains, trajs + trajs, n_save=N_SAVE, progress=progress)
+        out = run_batch(plants, ctrl, g + g, trajs + trajs, progress=progress, solver=solver)
+        if counter is not None:
+            counter[0] += 2 * n
         return out["failure"] == 0
 
-    ends = stable([0.0] * 4 + [dm_max] * 4)
-    lo, hi = np.zeros(4), np.full(4, dm_max)
+    ends = stable([0.0] * n + [dm_max] * n)
+    lo, hi = np.zeros(n), np.full(n, dm_max)
     for _ in range(iters):
         a, b = lo + (hi - lo) / 3, lo + 2 * (hi - lo) / 3
         ok = stable(list(a) + list(b))
-        ok_a, ok_b = ok[:4], ok[4:]
+        ok_a, ok_b = ok[:n], ok[n:]
         lo, hi = np.where(ok_b, b, np.where(ok_a, a, lo)), np.where(ok_b, hi, np.where(ok_a, b, a))
-    cap = np.where(ends[4:], dm_max, lo)
-    cap = np.where(ends[:4], cap, -1.0)
+    cap = np.where(ends[n:], dm_max, lo)
+    cap = np.where(ends[:n], cap, -1.0)
     return dict(zip(names, cap.tolist()))
 
 
@@ -179,22 +187,60 @@ def _table(rows, plant):
     return "\n".join(lines)
 
 
+TUNED_SUFFIX = "-tuned"
+
+
+def _load_tuned(tuned_dir) -> dict:
+    """``{plant: {controller: (gains, source)}}`` from a tune directory (or a directory of
+    them), preferring for each plant the tunes made on it (``tuned_gains_from_dir``)."""
+    from ._tuning import tuned_gains_from_dir
+
+    return {kind: tuned_gains_from_dir(tuned_dir, plant=kind, with_source=True)
+            for kind in ("elastic", "rigid")}
+
+
+def _tuned_study(params, kind, tuned: dict, trajs, dms, *, progress=None):
+    """``study`` for each tuned controller (one gain set for every trajectory), its rows and
+    series labelled ``NAME-tuned``."""
+    rows, series = [], {}
+    for name, (g, _) in tuned.items():
+        r, s = study(params, kind, [name], trajs, dms, gains={name: g}, progress=progress)
+        rows += [dict(r_, controller=name + TUNED_SUFFIX) for r_ in r]
+        series.update({(name + TUNED_SUFFIX, t, dm): v for (_, t, dm), v in s.items()})
+    return rows, series
+
+
 def reproduce(out_dir="results/reproduce", params: Params | None = None, *, progress: bool = True,
-              capacity_iters: int = 6) -> dict:
-    """Run the whole study and write its files into ``out_dir``; returns a summary dict."""
+              capacity_iters: int = 6, tuned=None) -> dict:
+    """Run the whole study and write its files into ``out_dir``; returns a summary dict.
+
+    ``tuned``: a directory written by ``biglide tune`` (or a directory of such
+    directories); its controllers join the comparison as ``NAME-tuned`` (one gain set for
+    all trajectories) on both plants, in the metrics, figures, payload capacity and a
+    report section against their pole-placement baselines.
+    """
     t_start = time.perf_counter()
     params = paper_params() if params is None else params
+    tuned = _load_tuned(tuned) if tuned is not None else {"elastic": {}, "rigid": {}}
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     ctrls, trajs, dms = list(CONTROLLERS), list(PAPER_TRAJECTORIES), [0.0, float(params.dm_paper)]
     dm_max = float(params.dm_paper)
     per_ctrl = len(trajs) * len(dms)
+    n_tuned = len(tuned["elastic"]) + len(tuned["rigid"])
     n_runs = (len(ctrls) * per_ctrl * (2 + len(ZETAS) * len(MEASUREMENTS) - 1)
-              + 2 * len(ctrls) * 8 * (1 + capacity_iters))
+              + 2 * len(ctrls) * 8 * (1 + capacity_iters)
+              + n_tuned * (per_ctrl + 8 * (1 + capacity_iters)))
     bar = tqdm(total=n_runs, desc="reproduce", unit="rollout", disable=not progress)
 
     rows_e, series_e = study(params, "elastic", ctrls, trajs, dms, progress=bar)
     rows_r, series_r = study(params, "rigid", ctrls, trajs, dms, progress=bar)
+    tuned_rows, tuned_series = {}, {}
+    for kind in ("elastic", "rigid"):
+        tuned_rows[kind], tuned_series[kind] = _tuned_study(params, kind, tuned[kind], trajs, dms,
+                                                            progress=bar)
+    rows_e, rows_r = rows_e + tuned_rows["elastic"], rows_r + tuned_rows["rigid"]
+    series_e, series_r = {**series_e, **tuned_series["elastic"]}, {**series_r, **tuned_series["rigid"]}
     _write_csv(out / "metrics.csv", rows_e, METRIC_COLUMNS + ["t_end"])
     _write_csv(out / "metrics_rigid.csv", rows_r, METRIC_COLUMNS + ["t_end"])
 
@@ -213,6 +259,11 @@ def reproduce(out_dir="results/reproduce", params: Params | None = None, *, prog
     cap_traj = {kind: {c: payload_capacity(params, kind, c, dm_max=dm_max, iters=capacity_iters,
                                            progress=bar) for c in ctrls}
                 for kind in ("elastic", "rigid")}
+    for kind in ("elastic", "rigid"):
+        for name, (g, _) in tuned[kind].items():
+            cap_traj[kind][name + TUNED_SUFFIX] = payload_capacity(
+                params, kind, name, dm_max=dm_max, iters=capacity_iters, progress=bar,
+                gains={t: g for t in trajs})
     bar.close()
     cap = {kind: {c: min(v.values()) for c, v in d.items()} for kind, d in cap_traj.items()}
     with open(out / "capacity.csv", "w", newline="") as fh:
@@ -224,10 +275,11 @@ def reproduce(out_dir="results/reproduce", params: Params | None = None, *, prog
 
     figures = []
     for kind, series, rows in (("elastic", series_e, rows_e), ("rigid", series_r, rows_r)):
+        labels = ctrls + [n + TUNED_SUFFIX for n in tuned[kind]]
         for t in ("T1", "T2"):
             for dm in dms:
                 name = f"fig_{kind}_{t}_dm{dm:g}.png"
-                response_figure({c: series[(c, t, dm)] for c in ctrls},
+                response_figure({c: series[(c, t, dm)] for c in labels},
                                 f"{kind} plant, {t}, dm = {dm:g} kg", out / name)
                 figures.append(name)
         for dm in dms:
@@ -240,12 +292,18 @@ def reproduce(out_dir="results/reproduce", params: Params | None = None, *, prog
     eig = _eigen_table(params)
     elapsed = time.perf_counter() - t_start
     report = _report(params, rows_e, rows_r, sens_rows, cap, cap_traj, eig,
-                     _claims(rows_e, rows_r, series_e, series_r, cap), figures, elapsed)
+                     _claims(rows_e, rows_r, series_e, series_r, cap), figures, elapsed,
+                     tuned=tuned)
     (out / "report.md").write_text(report)
     summary = dict(out=str(out), rollouts=n_runs, seconds=round(elapsed, 1),
-                   stable_elastic=sum(r["stable"] for r in rows_e),
-                   stable_rigid=sum(r["stable"] for r in rows_r), runs_per_plant=len(rows_e),
-                   capacity_kg=cap, figures=len(figures))
+                   stable_elastic=sum(r["stable"] for r in rows_e if r["controller"] in ctrls),
+                   stable_rigid=sum(r["stable"] for r in rows_r if r["controller"] in ctrls),
+                   runs_per_plant=len(ctrls) * per_ctrl, capacity_kg=cap, figures=len(figures))
+    if n_tuned:
+        summary["tuned"] = {kind: {n + TUNED_SUFFIX: dict(
+            source=src, capacity_kg=cap[kind][n + TUNED_SUFFIX],
+            stable=sum(r["stable"] for r in tuned_rows[kind] if r["controller"] == n + TUNED_SUFFIX))
+            for n, (_, src) in d.items()} for kind, d in tuned.items()}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
 
@@ -270,7 +328,42 @@ def _eigen_table(params):
     return rows
 
 
-def _report(params, rows_e, rows_r, sens_rows, cap, cap_traj, eig, claims, figures, elapsed):
+def _tuned_section(rows_by_plant: dict, cap: dict, tuned: dict) -> list[str]:
+    """Report lines: each tuned controller against its pole-placement baseline, per plant."""
+    from ._tuning import targets
+
+    lines = [
+        "## Tuned controllers (`--tuned`)",
+        "",
+        "Gains from `biglide tune`, one gain set for all four trajectories, against the "
+        "pole-placement baseline of the same controller in the tables above. The IAE and ISV "
+        "ratios are the summed criteria over the scenarios where the baseline is stable (n/a "
+        "where it is stable in none, or where the tuned gains fail in one of them).",
+        "",
+        "| plant | controller | tuned on (directory) | stable: baseline -> tuned | summed IAE / baseline's "
+        "| summed ISV / baseline's | payload capacity (kg): baseline -> tuned |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for kind, d in tuned.items():
+        rows = rows_by_plant[kind]
+        for name, (_, src) in d.items():
+            base = [r for r in rows if r["controller"] == name]
+            tun = [r for r in rows if r["controller"] == name + TUNED_SUFFIX]
+            tg = targets(base, tun, cap[kind][name], cap[kind][name + TUNED_SUFFIX])
+
+            def ratio(v):
+                return "n/a" if v is None else f"{v:.3f}"
+
+            lines.append(
+                f"| {kind} | {name} | {src['plant']}{' (strict)' if src['strict'] else ''} "
+                f"(`{src['dir']}`) | {tg['baseline_stable']}/{tg['n']} -> {tg['tuned_stable']}/{tg['n']} | "
+                f"{ratio(tg['iae_ratio'])} | {ratio(tg['isv_ratio'])} | "
+                f"{_fmt(cap[kind][name])} -> {_fmt(cap[kind][name + TUNED_SUFFIX])} |")
+    return lines + [""]
+
+
+def _report(params, rows_e, rows_r, sens_rows, cap, cap_traj, eig, claims, figures, elapsed,
+            tuned=None):
     m_ref = modes(params)
     m_low = modes(params, PAPER_TRAJECTORIES["T1"][0])
     m_pay = modes(params, PAPER_TRAJECTORIES["T1"][0], float(params.dm_paper))
@@ -414,6 +507,10 @@ def _report(params, rows_e, rows_r, sens_rows, cap, cap_traj, eig, claims, figur
         + (", ".join(c for c, v in cap["rigid"].items() if v >= float(params.dm_paper)) or "none")
         + ".",
         "",
+    ]
+    if tuned and any(tuned.values()):
+        lines += _tuned_section({"elastic": rows_e, "rigid": rows_r}, cap, tuned)
+    lines += [
         "## Figures",
         "",
     ]

@@ -40,13 +40,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._json import jsonable as _clean
-from ._batch import criteria_rows, run_batch
 from ._closedloop import SolverConfig
 from ._controllers import CONTROLLERS, DEFAULT_OMEGA, controller_class, make_controller
 from ._controllers._smc import DEFAULT_EPS
 from ._errors import ConfigError
 from ._params import paper_params
-from ._simulate import PLANTS, make_plant
+from ._simulate import PLANTS
 from ._trajectories import paper_trajectory
 from ._tuning_objective import (
     AGGREGATIONS, DEFAULT_CVAR_ALPHA, DEFAULT_FAIL_PENALTY, DEFAULT_IAE_WEIGHT,
@@ -440,34 +439,12 @@ def _rows_summary(rows) -> dict:
 
 def payload_capacity_gains(params, kind, name, gains_per_traj: dict, *, dm_max, iters=6,
                            measurement="link", sign="tanh", solver=SolverConfig(), counter=None):
-    """Per trajectory, the largest dm in [0, dm_max] tracked stably (-1: unstable at 0).
+    """Per trajectory, the largest dm in [0, dm_max] tracked stably (-1: unstable at 0):
+    the batched trisection of ``biglide reproduce`` with one gain set per trajectory name."""
+    from ._reproduce import payload_capacity
 
-    The batched trisection of ``biglide reproduce`` (``_reproduce.payload_capacity``) with
-    given gains (one gain set per trajectory name).
-    """
-    ctrl = make_controller(name, params, sign)
-    names = list(gains_per_traj)
-    trajs = [paper_trajectory(t) for t in names]
-    gains = [gains_per_traj[t] for t in names]
-    n = len(names)
-
-    def stable(dms):
-        plants = [make_plant(params, kind, d, measurement=measurement) for d in dms]
-        out = run_batch(plants, ctrl, gains + gains, trajs + trajs, chunk=2 * n, solver=solver)
-        if counter is not None:
-            counter[0] += 2 * n
-        return out["failure"] == 0
-
-    ends = stable([0.0] * n + [dm_max] * n)
-    lo, hi = np.zeros(n), np.full(n, dm_max)
-    for _ in range(iters):
-        a, b = lo + (hi - lo) / 3, lo + 2 * (hi - lo) / 3
-        ok = stable(list(a) + list(b))
-        ok_a, ok_b = ok[:n], ok[n:]
-        lo, hi = np.where(ok_b, b, np.where(ok_a, a, lo)), np.where(ok_b, hi, np.where(ok_a, b, a))
-    cap = np.where(ends[n:], dm_max, lo)
-    cap = np.where(ends[:n], cap, -1.0)
-    return dict(zip(names, cap.tolist()))
+    return payload_capacity(params, kind, name, dm_max=dm_max, iters=iters, measurement=measurement,
+                            gains=gains_per_traj, sign=sign, solver=solver, counter=counter)
 
 
 def targets(base_rows, tuned_rows, cap_base, cap_tuned) -> dict:
@@ -1029,14 +1006,17 @@ def run_tune(config: TuneConfig, out_dir, *, params=None, resume=True, progress=
 
 
 # =========================================================================== reproduce hook
-def tuned_gains_from_dir(path, plant: str | None = None, *, as_dict: bool = False) -> dict:
+def tuned_gains_from_dir(path, plant: str | None = None, *, as_dict: bool = False,
+                         with_source: bool = False) -> dict:
     """``{controller: gains}`` from a tune directory or a directory of tune directories.
 
     A tune directory holds ``gains.json`` and ``result.json`` (the controller, the plant it
     was tuned on, whether ``--strict``). When several directories tune the same controller
     the one tuned on ``plant`` (if given) wins, then a default (non-strict) tune over a
     strict one, then the first by path. ``as_dict`` returns the ``{key: [x, y]}`` mappings
-    instead of gain pytrees. For ``biglide reproduce --tuned DIR`` call it once per plant.
+    instead of gain pytrees; ``with_source`` makes each value a pair ``(gains, source)``
+    with ``source = dict(dir, plant, strict)`` of the tune chosen. For ``biglide reproduce
+    --tuned DIR`` call it once per plant.
     """
     root = pathlib.Path(path)
     if not root.is_dir():
@@ -1050,16 +1030,21 @@ def tuned_gains_from_dir(path, plant: str | None = None, *, as_dict: bool = Fals
         meta_path = d / "result.json"
         if not meta_path.is_file():
             raise ConfigError(f"{d}/gains.json has no result.json beside it (which controller?)")
-        meta = json.loads(meta_path.read_text())
-        name = meta["controller"]
+        try:
+            meta = json.loads(meta_path.read_text())
+            data = json.loads((d / "gains.json").read_text())
+            name = meta["controller"]
+        except (json.JSONDecodeError, KeyError, TypeError) as e:
+            raise ConfigError(f"malformed tune directory {str(d)!r}: {e}") from None
         rank = (0 if plant is None or meta.get("plant") == plant else 1, bool(meta.get("strict")), str(d))
-        data = json.loads((d / "gains.json").read_text())
-        candidates.setdefault(name, []).append((rank, data))
+        source = dict(dir=str(d), plant=meta.get("plant"), strict=bool(meta.get("strict")))
+        candidates.setdefault(name, []).append((rank, data, source))
     out = {}
     for name, cands in candidates.items():
-        data = min(cands, key=lambda c: c[0])[1]
-        out[name] = data if as_dict else controller_class(name).gains_type.from_mapping(
-            data, source=f"tuned {name}")
+        _, data, source = min(cands, key=lambda c: c[0])
+        g = data if as_dict else controller_class(name).gains_type.from_mapping(
+            data, source=f"{source['dir']}/gains.json")
+        out[name] = (g, source) if with_source else g
     return out
 
 

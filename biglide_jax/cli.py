@@ -206,7 +206,8 @@ def cmd_reproduce(args):
     from ._reproduce import reproduce
 
     p = _load_params(args)
-    summary = reproduce(args.out, p, progress=not args.no_progress, capacity_iters=args.capacity_iters)
+    summary = reproduce(args.out, p, progress=not args.no_progress, capacity_iters=args.capacity_iters,
+                        tuned=args.tuned)
     print(f"wrote {summary['out']}/metrics.csv, metrics_rigid.csv, sensitivity.csv, capacity.csv, "
           f"{summary['figures']} figures and report.md in {summary['seconds']} s")
     print(f"stable runs: elastic {summary['stable_elastic']}/{summary['runs_per_plant']}, "
@@ -421,6 +422,10 @@ def build_parser():
     sp.add_argument("--out", default="results/reproduce", metavar="DIR", help="default results/reproduce")
     sp.add_argument("--capacity-iters", type=int, default=6, metavar="N",
                     help="trisection rounds of the payload-capacity search (default 6)")
+    sp.add_argument("--tuned", metavar="DIR", default=None,
+                    help="add tuned controllers to the comparison (as NAME-tuned): a directory "
+                         "written by `biglide tune`, or a directory of them (e.g. results/tune); "
+                         "for each plant the tunes made on that plant are preferred")
     sp.add_argument("--no-progress", action="store_true", help="no progress bar")
     sp.add_argument("--json", action="store_true", help="last stdout line: a JSON summary")
     sp.set_defaults(func=cmd_reproduce)

@@ -66,6 +66,7 @@ def test_modes_map_prints_table(capsys, tmp_path):
     (["simulate", "--from=0,0.04", "--to=0,0.069"], "outside the workspace"),
     (["simulate", "--omega", "20"], "omega_r/2"),
     (["simulate", "--dm", "-0.2"], "payload"),
+    (["reproduce", "--tuned", "no/such/dir"], "does not exist"),
 ])
 def test_bad_input_exits_2_with_message(argv, pattern, capsys):
     assert main(argv) == 2

@@ -265,6 +265,47 @@ def test_tuned_gains_from_dir(tmp_path):
     assert tu.tuned_gains_from_dir(d, as_dict=True)["smc-bs"]["k"] == [12.0, 11.0]
     with pytest.raises(bj.ConfigError):
         tu.tuned_gains_from_dir(tmp_path / "missing")
+    # the tune made on the plant asked for wins, and the source says which one was taken
+    e = tmp_path / "smc-bs-elastic"
+    e.mkdir()
+    (e / "gains.json").write_text(json.dumps({"k": [3.0, 3.0], "beta": [1.0, 1.0],
+                                              "gamma": [1.0, 1.0], "eps": [0.05, 0.05]}))
+    (e / "result.json").write_text(json.dumps({"controller": "smc-bs", "plant": "elastic"}))
+    for plant, want in (("rigid", 12.0), ("elastic", 3.0)):
+        g, src = tu.tuned_gains_from_dir(tmp_path, plant=plant, with_source=True)["smc-bs"]
+        assert float(np.asarray(g.k)[0]) == want and src["plant"] == plant
+    (e / "result.json").write_text("{not json")
+    with pytest.raises(bj.ConfigError, match="malformed"):
+        tu.tuned_gains_from_dir(tmp_path)
+
+
+def test_reproduce_adds_tuned_controllers(tmp_path):
+    """``biglide reproduce --tuned``: the tuned rows are the same rollouts as ``biglide eval``
+    of those gains, and the report compares them with the baseline."""
+    from biglide_jax import _reproduce as rp
+
+    d = tmp_path / "tune" / "smc-bs-rigid"
+    d.mkdir(parents=True)
+    gains = {"k": [14.0, 14.0], "beta": [12.0, 12.0], "gamma": [150.0, 150.0], "eps": [0.05, 0.05]}
+    (d / "gains.json").write_text(json.dumps(gains))
+    (d / "result.json").write_text(json.dumps({"controller": "smc-bs", "plant": "rigid"}))
+    tuned = rp._load_tuned(tmp_path / "tune")
+    assert set(tuned["rigid"]) == set(tuned["elastic"]) == {"smc-bs"}
+    p = bj.paper_params()
+    trajs, dms = ["T1", "T2"], [0.0, 0.816]
+    rows, series = rp._tuned_study(p, "rigid", tuned["rigid"], trajs, dms)
+    assert [r["controller"] for r in rows] == ["smc-bs-tuned"] * 4
+    assert set(series) == {("smc-bs-tuned", t, dm) for t in trajs for dm in dms}
+    tu.write_gain_table(tmp_path / "gains.csv", {"tuned": gains})
+    table = bj.parse_gain_table(bj.read_gain_table(tmp_path / "gains.csv"), "smc-bs")
+    ev = bj.evaluate("smc-bs", table, trajectories=trajs, dms=dms, params=p, plant="rigid")
+    by = {(r["trajectory"], r["dm"]): r for r in ev["rows"]}
+    for r in rows:
+        np.testing.assert_allclose(r["iae_x"], by[(r["trajectory"], r["dm"])]["iae_x"], rtol=1e-9)
+    base, _ = rp.study(p, "rigid", ["smc-bs"], trajs, dms)
+    cap = {"rigid": {"smc-bs": 0.816, "smc-bs-tuned": 0.5}}
+    text = "\n".join(rp._tuned_section({"rigid": base + rows}, cap, {"rigid": tuned["rigid"]}))
+    assert "| rigid | smc-bs | rigid (`" in text and "0.816 -> 0.5" in text
 
 
 def test_config_is_validated():
