@@ -38,3 +38,4 @@ from ._eval import GainTable, evaluate, parse_gain_table, read_table as read_gai
 from ._sweep import DEFAULT_CONFIG as SWEEP_DEFAULTS, load_config as load_sweep_config, run_sweep
 from ._reproduce import reproduce
 from ._tuning import TuneConfig, run_tune, tuned_gains_from_dir
+from ._fastloop import ADJOINTS, BatchRunner, batched_rollout, cpu_xla_flags

@@ -44,6 +44,7 @@ import tempfile
 import time
 
 ZETA = 0.6
+GRAD_REF_DT = 6.25e-5  # s, the reference gradient's step (32 x finer than 2 ms)
 OMEGA = 10.0
 T1 = ((-0.04, 0.025), (0.04, 0.025), 1.0)
 HORIZON = 2.0
@@ -245,12 +246,29 @@ def w_grad(cfg):
 
     out = {}
     reps = cfg["reps"]
+    # The reference gradient: the exact derivative of fixed-step Tsit5 at a step 32 times
+    # finer than the throughput path's (its own uncertainty: the distance to the
+    # continuous adjoint at that step, reported beside it).
+    ref_solver = bj.SolverConfig(solver="tsit5", dt=GRAD_REF_DT)
+
+    def J_ref(v, adjoint):
+        return jnp.sum(batched_rollout(plant, ctrl, unflat(v), traj, solver=ref_solver, adjoint=adjoint).iae)
+
+    g_ref = np.asarray(jax.jit(jax.grad(lambda v: J_ref(v, "checkpoint")))(v0[None]))[0]
+    g_ref_c = np.asarray(jax.jit(jax.grad(lambda v: J_ref(v, "continuous")))(v0[None]))[0]
+    out["reference"] = dict(dt=GRAD_REF_DT, gradient=g_ref.tolist(),
+                            continuous_vs_discrete=float(np.linalg.norm(g_ref_c - g_ref) / np.linalg.norm(g_ref)))
+
+    def rel_err(g):
+        return float(np.linalg.norm(np.asarray(g) - g_ref) / np.linalg.norm(g_ref))
+
     for method in cfg["methods"]:
         solver = _solver(method)
         for n in cfg["batches"]:
             if method["solver"] == "default" and n > 1:
                 continue
             V = jnp.broadcast_to(v0, (n, v0.size))
+            modes = {}
             if method["solver"] == "default":
                 fwd_solver = bj.SolverConfig(adjoint="forward")
 
@@ -259,31 +277,39 @@ def w_grad(cfg):
 
                 def Jf(v):
                     return J(v, fwd_solver)
+
+                modes["reverse"] = jax.grad(J)
             else:
-                def J(v, s=solver):
-                    return jnp.sum(batched_rollout(plant, ctrl, unflat(v), traj, solver=s).iae)
+                def J(v, adjoint="checkpoint"):
+                    return jnp.sum(batched_rollout(plant, ctrl, unflat(v), traj, solver=solver,
+                                                   adjoint=adjoint).iae)
 
                 Jf = J
-            fwd = jax.jit(J)
-            rev = jax.jit(jax.grad(J))
+                modes["reverse"] = jax.grad(J)
+                modes["continuous"] = jax.grad(lambda v: J(v, "continuous"))
             # forward mode: 8 tangents, one per gain entry, shared by the members
-            fmode = jax.jit(lambda V: jax.jacfwd(lambda d: Jf(V + d[None, :]))(jnp.zeros(v0.size)))
+            modes["forward_mode"] = lambda V: jax.jacfwd(lambda d: Jf(V + d[None, :]))(jnp.zeros(v0.size))
             row = {}
-            for name, f in (("forward", fwd), ("reverse", rev), ("forward_mode", fmode)):
+            for name, f in (("forward", J), *modes.items()):
+                f = jax.jit(f)
                 t0 = time.perf_counter()
-                jax.block_until_ready(f(V))
+                val = jax.block_until_ready(f(V))
                 first = time.perf_counter() - t0
                 best, med, cpu = _timeit(lambda: jax.block_until_ready(f(V)), reps)
                 row[name] = dict(best_s=best, median_s=med, first_s=first)
-            g_rev = np.asarray(rev(V)).reshape(n, -1)[0]
-            g_fwd = np.asarray(fmode(V)) / 1.0
-            row["grad_reverse_member0"] = g_rev.tolist()
-            row["grad_forward_sum"] = g_fwd.tolist()
-            row["ratio_reverse"] = row["reverse"]["best_s"] / row["forward"]["best_s"]
-            row["ratio_forward_mode"] = row["forward_mode"]["best_s"] / row["forward"]["best_s"]
+                if name != "forward":
+                    # member 0's gradient (forward mode: the sum over identical members / n)
+                    g0 = np.asarray(val).reshape(n, -1)[0] if name != "forward_mode" else np.asarray(val) / n
+                    row[name]["error_vs_reference"] = rel_err(g0)
+                    row[name]["ratio"] = best / row["forward"]["best_s"]
+            row["ratio_reverse"] = row["reverse"]["ratio"]
+            row["ratio_forward_mode"] = row["forward_mode"]["ratio"]
+            if "continuous" in row:
+                row["ratio_continuous"] = row["continuous"]["ratio"]
             out[f"{method['name']}@{n}"] = row
-            print(f"[bench] grad {method['name']} batch {n}: rev {row['ratio_reverse']:.2f}x "
-                  f"fwd {row['ratio_forward_mode']:.2f}x", file=sys.stderr, flush=True)
+            print(f"[bench] grad {method['name']} batch {n}: " + ", ".join(
+                f"{k} {row[k]['ratio']:.2f}x (error {row[k]['error_vs_reference']:.1e})" for k in modes),
+                file=sys.stderr, flush=True)
     return out
 
 
@@ -724,16 +750,32 @@ def report(res) -> str:
              "repetition: 2 means both cores worked the whole time.\n")
     # gradients
     L.append("### (d) One gradient of IAE_x + IAE_y with respect to all 8 gains, relative to one forward rollout\n")
-    L.append("| path | batch | forward (ms) | reverse-mode gradient | forward-mode gradient (8 tangents) |")
-    L.append("|---|---|---|---|---|")
-    for key, g in res["grad"].items():
+    gr = res["grad"]
+    ref = gr["reference"]
+    L.append("| path | batch | forward (ms) | reverse mode, exact discrete (`checkpoint`) | reverse mode, "
+             "continuous adjoint | forward mode (8 tangents) |")
+    L.append("|---|---|---|---|---|---|")
+
+    def cell(g, k):
+        if k not in g or not isinstance(g[k], dict):
+            return "-"
+        return f"{g[k]['ratio']:.2f}x ({g[k]['best_s'] * 1e3:.1f} ms; error {g[k]['error_vs_reference']:.1e})"
+
+    for key, g in gr.items():
+        if key == "reference":
+            continue
         name, n = key.rsplit("@", 1)
-        L.append(f"| {name} | {n} | {g['forward']['best_s'] * 1e3:.1f} | {g['ratio_reverse']:.2f}x "
-                 f"({g['reverse']['best_s'] * 1e3:.1f} ms) | {g['ratio_forward_mode']:.2f}x "
-                 f"({g['forward_mode']['best_s'] * 1e3:.1f} ms) |")
+        L.append(f"| {name} | {n} | {g['forward']['best_s'] * 1e3:.1f} | {cell(g, 'reverse')} | "
+                 f"{cell(g, 'continuous')} | {cell(g, 'forward_mode')} |")
     L.append("\nAt batch n the gradient is that of the sum over the members (each member's own "
              "gradient, in one reverse pass; forward mode pushes 8 tangents shared by the members). "
-             "Target: at most 4x.\n")
+             "\"error\" is the relative 2-norm distance of member 0's gradient to a reference: the exact "
+             f"derivative of fixed-step Tsit5 at dt = {ref['dt'] * 1e3:g} ms, itself within "
+             f"{ref['continuous_vs_discrete']:.1e} of the continuous adjoint at that step. The gradients "
+             "of every 1-2 ms method are about 1 % off, though their criteria are within 1e-4: the "
+             "smooth friction law's slope at zero velocity (time constant m_a v_eps / Gfc = 2 ms) and "
+             "the |e| kinks of the IAE are not resolved by such steps at each velocity reversal or "
+             "zero crossing. Target: at most 4x.\n")
     # startup
     st = res["startup"]
     L.append("### (e) Start-up: import plus first compilation and run (batch 64, all cores)\n")
@@ -759,8 +801,8 @@ def report(res) -> str:
              f"({(x['temp_size_in_bytes'] + x['argument_size_in_bytes'] + x['output_size_in_bytes']) / mem['chunk']:.0f} "
              f"bytes per member). Peak reset with `/proc/self/clear_refs`: {mem['peak_reset']}.\n")
     L.append("### Targets\n")
-    g_best = min(min(g["ratio_reverse"], g["ratio_forward_mode"]) for k, g in res["grad"].items()
-                 if not k.startswith("default"))
+    g_best = min(min(g[m]["ratio"] for m in ("reverse", "continuous", "forward_mode") if m in g)
+                 for k, g in res["grad"].items() if k != "reference" and not k.startswith("default"))
     L.append("| target | measured | |")
     L.append("|---|---|---|")
     L.append(f"| >= 250x SciPy LSODA per rollout | {r_sp:.0f}x | {'met' if r_sp >= 250 else 'NOT met'} |")

@@ -448,7 +448,7 @@ def _normalise_axes(in_axes):
 
 def batched_rollout(plant, controller, gains, trajectory, *, in_axes=(None, 0, None),
                     start: str = "equilibrium", solver: SolverConfig = SolverConfig(dt=2e-3),
-                    dtype=None, remat: bool = True) -> Rollout:
+                    dtype=None, adjoint: str = "checkpoint") -> Rollout:
     """Closed loops of a batch, as ``jax.vmap(rollout, in_axes)`` but faster (module doc).
 
     ``in_axes``: for each of ``(plant, gains, trajectory)``, 0 (stacked with a leading
@@ -459,8 +459,12 @@ def batched_rollout(plant, controller, gains, trajectory, *, in_axes=(None, 0, N
     ``jax.vmap(rollout)``. ``dtype``
     ``jnp.float32`` integrates in single precision (the equilibrium start is solved in the
     default precision first; twice as fast, but on smc-bs / T1 IAE_y is then off by about
-    1 %: check it is accurate enough for the use); ``remat`` recomputes each step in reverse-mode AD instead of
-    storing its intermediates (memory O(steps x state) per member).
+    1 %: check it is accurate enough for the use). ``adjoint`` is how reverse-mode AD
+    runs the loop backwards (:func:`_scan_steps`): ``"checkpoint"`` (default: the exact
+    derivative of the discrete scheme, each step recomputed; forward mode works too),
+    ``"store"`` (every step's intermediates stored) or ``"continuous"`` (the continuous
+    adjoint, integrated backwards by RK4 on the same grid: the fastest measured gradient,
+    accurate to the order of the integration; reverse mode only).
 
     Returns a :class:`~biglide_jax.Rollout` whose arrays have a leading batch axis.
     """
@@ -475,7 +479,7 @@ def batched_rollout(plant, controller, gains, trajectory, *, in_axes=(None, 0, N
     _batch_size((plant, gains, trajectory), (pa, ga, ta))  # refuses an unbatched call
     x0, c0, flag0 = _start_states(plant, controller, gains, trajectory, (pa, ga, ta), start)
     return _integrate(plant, controller, gains, trajectory, x0, c0, flag0, (pa, ga, ta), solver,
-                      dtype, remat)
+                      dtype, adjoint)
 
 
 def _start_states(plant, controller, gains, trajectory, axes, start):
@@ -484,7 +488,134 @@ def _start_states(plant, controller, gains, trajectory, axes, start):
                     in_axes=axes)(plant, gains, trajectory)
 
 
-def _integrate(plant, controller, gains, trajectory, x0, c0, flag0, axes, solver, dtype, remat):
+ADJOINTS = ("checkpoint", "store", "continuous")
+
+
+def _scan_steps(advance, field, h, first, count, coef, carry, ftype, adjoint):
+    """Steps ``first .. first + count - 1`` (all of size ``h``, step ``k`` starting at
+    ``t = k h``) of ``carry <- advance(coef, carry, t, h)`` in one ``lax.scan``.
+
+    Reverse-mode AD of the loop, by ``adjoint``:
+
+    * ``"checkpoint"`` (default): JAX's autodiff of the scan, each step
+      ``jax.checkpoint``-ed: the exact derivative of the discrete scheme, memory one state
+      per step and member. Forward mode works too.
+    * ``"store"``: the same, every step's intermediates stored (more memory, slower here).
+    * ``"continuous"``: the continuous adjoint, reverse mode only. The forward pass keeps
+      each step's start state; the backward pass integrates
+
+          d lambda / dt = -(df/dZ)^T lambda,   d mu / dt = -(df/dcoef)^T lambda,
+
+      from ``lambda(T) = dJ/dZ(T)`` down to the segment's start with classical RK4 on the
+      same grid, ``Z`` between two stored states given by the cubic Hermite interpolant of
+      the states and their derivatives (error O(h^4), as the adjoint's; e.g. Hairer,
+      Norsett & Wanner, *Solving ODEs I*, II.6, dense output). The result is the gradient
+      of the continuous-time criteria to the order of the integration, not the exact
+      derivative of the discrete scheme (``"checkpoint"``); as dt shrinks both converge
+      to the same gradient (``tests/test_fastloop.py``). Per step it costs two
+      linearisations of the field (at ``t_k``, shared with the next step backwards, and at
+      the midpoint, shared by two stages) and four transposes: measured 4.6-5x a forward
+      rollout against 9-10x for ``"checkpoint"``, at a similar accuracy (``BENCHMARKS.md``).
+      A member that fails is frozen by the forward pass; its adjoint stops there too.
+    """
+    ks = jnp.arange(first, first + count)
+
+    def t_of(k):
+        return k.astype(ftype) * h
+
+    if adjoint not in ADJOINTS:
+        raise ConfigError(f"unknown adjoint {adjoint!r}; allowed: {', '.join(ADJOINTS)}")
+    if adjoint != "continuous":
+        def step(c, k):
+            return advance(coef, c, t_of(k), h), None
+
+        return jax.lax.scan(jax.checkpoint(step) if adjoint == "checkpoint" else step, carry, ks)[0]
+    return _continuous_adjoint_scan(advance, field, h, t_of, ks, coef, carry)
+
+
+def _continuous_adjoint_scan(advance, field, h, t_of, ks, coef, carry):
+    """The scan of :func:`_scan_steps` with the continuous adjoint as its VJP."""
+    # Only the inexact leaves of coef are differentiable; which of them the outer
+    # derivative perturbs is known in fwd (symbolic zeros), and only those get cotangents,
+    # so constants shared by the batch cost no per-step reductions.
+    diff, static = eqx.partition(coef, eqx.is_inexact_array)
+    perturbed = {}
+
+    def scan(d, c0):
+        co = eqx.combine(d, static)
+        return jax.lax.scan(lambda c, k: (advance(co, c, t_of(k), h), (c[0], c[1])), c0, ks)
+
+    @jax.custom_vjp
+    def run(d, Z0, f0, te0):
+        return scan(d, (Z0, f0, te0))[0]
+
+    def fwd(d, Z0, f0, te0):
+        perturbed["d"] = jax.tree.map(lambda x: x.perturbed, d)
+        d, Z0, f0, te0 = jax.tree.map(lambda x: x.value, (d, Z0, f0, te0))
+        out, (Zs, Fs) = scan(d, (Z0, f0, te0))
+        return out, (d, Zs, Fs, out[0])
+
+    def bwd(res, g):
+        d, Zs, Fs, ZT = res
+        lam_T = g[0]
+        if isinstance(lam_T, jax.custom_derivatives.SymbolicZero):
+            lam_T = jnp.zeros(lam_T.shape, lam_T.dtype)
+        var, const = eqx.partition(d, perturbed["d"])
+
+        def f(v, t, Z):
+            return field(eqx.combine(eqx.combine(v, const), static), t, Z)
+
+        # A member frozen (failed) before a step gets zero cotangents there, so it adds
+        # nothing to mu and its lambda stays; where its state may be non-finite it is
+        # replaced by the segment's (finite) start, so a zero cotangent never meets an inf.
+        Z_safe = Zs[0]
+
+        def lin(t, Z):
+            """f(t, Z) and its VJP (one linearisation, applied to several cotangents)."""
+            return jax.vjp(lambda v, Z_: f(v, t, Z_), var, Z)
+
+        # Iteration k runs step k backwards (t_k + h -> t_k). Its last stage and the first
+        # stage of step k - 1 sit at the same point (t_k, Z_k): one linearisation serves
+        # both, so a step costs two linearisations (Z_k and the midpoint) and four
+        # transposes. Fp (step k - 1's flags) masks the stage done for step k - 1.
+        def body(c, x):
+            lam, mu, a1, Z1, f1 = c  # lambda at t_k + h, step k's first stage, Z and f there
+            k, Z0, F0, Fp = x
+            t0 = t_of(k)
+            alive = (F0 == 0)[None, :]
+            alive_p = (Fp == 0)[None, :]
+            f0, vjp0 = lin(t0, jnp.where(alive_p, Z0, Z_safe))
+
+            def stage(vjp, u, live):
+                mu_i, a_i = vjp(jnp.where(live, u, 0.0))
+                return mu_i, jnp.where(live, a_i, 0.0)
+
+            m1, a1 = a1
+            Zm = 0.5 * (Z0 + Z1) + (0.125 * h) * (f0 - f1)  # cubic Hermite at t_k + h/2
+            _, vjpm = lin(t0 + 0.5 * h, jnp.where(alive, Zm, Z_safe))
+            m2, a2 = stage(vjpm, lam + (0.5 * h) * a1, alive)
+            m3, a3 = stage(vjpm, lam + (0.5 * h) * a2, alive)
+            m4, a4 = stage(vjp0, lam + h * a3, alive)
+            lam0 = lam + (h / 6.0) * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+            mu = jax.tree.map(lambda acc, x1, x2, x3, x4: acc + (h / 6.0) * (x1 + 2.0 * x2 + 2.0 * x3 + x4),
+                              mu, m1, m2, m3, m4)
+            return (lam0, mu, stage(vjp0, lam0, alive_p), Z0, f0), None
+
+        t_T = t_of(ks[-1]) + h
+        fT, vjpT = lin(t_T, ZT)
+        mT, aT = vjpT(jnp.where((Fs[-1] == 0)[None, :], lam_T, 0.0))
+        mu0 = jax.tree.map(jnp.zeros_like, var)
+        Fp = jnp.concatenate([Fs[:1], Fs[:-1]])  # the segment's first step has no step before it
+        init = (lam_T, mu0, (mT, aT), ZT, fT)
+        (lam0, mu, _, _, _), _ = jax.lax.scan(body, init, (ks, Zs, Fs, Fp), reverse=True)
+        return mu, lam0, None, None
+
+    run.defvjp(fwd, bwd, symbolic_zeros=True)
+    return run(diff, *carry)
+
+
+def _integrate(plant, controller, gains, trajectory, x0, c0, flag0, axes, solver, dtype,
+               adjoint="checkpoint"):
     """The fixed-step integration of a batch from its initial states (batch-last inside)."""
     pa, ga, ta = axes
     B = x0.shape[0]
@@ -509,40 +640,42 @@ def _integrate(plant, controller, gains, trajectory, x0, c0, flag0, axes, solver
         return jax.tree.map(lambda v: v.astype(ftype) if jnp.issubdtype(jnp.result_type(v), jnp.floating)
                             else v, tree)
 
+    # The field and the failure check take their coefficients explicitly (``coef``), so
+    # that the continuous adjoint can differentiate the field with respect to them.
     if _fusable(plant, controller, trajectory):
         coef = cast(_prepare(plant, controller, gains, trajectory))
         fused = _fused_for(plant, controller, trajectory)
 
-        def field(t, Z):
+        def field(coef, t, Z):
             out = fused(coef, t, tuple(_unstack(Z)))
-            return jnp.stack(jnp.broadcast_arrays(*out)).astype(ftype)
+            return jnp.stack(jnp.broadcast_arrays(*out)).astype(Z.dtype)
 
-        def flags_of(Z):
+        def flags_of(coef, Z):
             return _flags(plant, coef.plant, tuple(_unstack(Z)[:n_x]))
     else:
-        cplant, cgains, ctraj = cast(plant), cast(gains), cast(trajectory)
+        coef = (cast(plant), cast(gains), cast(trajectory))
 
         def member(t, z, pl, g, tr):
             dx, dc, dcost = _Loop(pl, controller, g, tr).vector_field(
                 t, (z[:n_x], z[n_x:n_x + n_c], z[n_x + n_c:]), None)
-            return jnp.concatenate([dx, dc, dcost]).astype(ftype)
+            return jnp.concatenate([dx, dc, dcost]).astype(z.dtype)
 
         vfield = jax.vmap(member, in_axes=(None, 1, pa, ga, ta), out_axes=1)
 
-        def field(t, Z):
-            return vfield(t, Z, cplant, cgains, ctraj)
+        def field(coef, t, Z):
+            return vfield(t, Z, *coef)
 
-        def flags_of(Z):
-            return _generic_flags(cplant, pa, Z[:n_x])
+        def flags_of(coef, Z):
+            return _generic_flags(coef[0], pa, Z[:n_x])
 
     a, b, c, need = _tableau(solver)
 
-    def advance(carry, t, h):
+    def advance(coef, carry, t, h):
         Z, flags, t_end = carry
-        Z1 = _rk_step(field, a, b, c, need, t, h, Z)
+        Z1 = _rk_step(lambda t_, Z_: field(coef, t_, Z_), a, b, c, need, t, h, Z)
         alive = flags == 0
         Z = jnp.where(alive[None, :], Z1, Z)
-        new = jnp.where(alive, flags_of(Z1), flags)
+        new = jnp.where(alive, flags_of(coef, Z1), flags)
         t_end = jnp.where(alive & (new != 0), t + h, t_end)
         return Z, new, t_end
 
@@ -557,29 +690,22 @@ def _integrate(plant, controller, gains, trajectory, x0, c0, flag0, axes, solver
     else:
         segments = [(0, 1, dt), (1, 1, 2.0 * h_u - dt), (2, n_run - 2, h_u)]
 
-    def step_fn(h, t_of):
-        def step(carry, k):
-            return advance(carry, t_of(k), h), None
-        return jax.checkpoint(step) if remat else step
-
     carry = (Z0, jnp.zeros((B,), jnp.int32), jnp.full((B,), t_stop, ftype))
     for first, count, h in segments:
         count = min(count, n_run - first)
         if count <= 0:
             continue
         if first == 1:  # the odd second step starts at dt
-            carry = advance(carry, jnp.asarray(dt, ftype), h)
+            carry = advance(coef, carry, jnp.asarray(dt, ftype), h)
         elif count == 1 and first == 0:
-            carry = advance(carry, jnp.asarray(0.0, ftype), h)
+            carry = advance(coef, carry, jnp.asarray(0.0, ftype), h)
         else:
-            hh = h
-            carry, _ = jax.lax.scan(step_fn(hh, lambda k, hh=hh: k.astype(ftype) * hh), carry,
-                                    jnp.arange(first, first + count))
+            carry = _scan_steps(advance, field, h, first, count, coef, carry, ftype, adjoint)
     ZT, flags, t_end = carry
     xT = jnp.stack([ZT[i] for i in range(n_x)], axis=-1).astype(x0.dtype)
     cost = jnp.stack([ZT[n_x + n_c + i] for i in range(4)], axis=-1).astype(x0.dtype)
     solver_flag = FLAG_SOLVER if n_run < n else 0
-    flags = flag0 | flags | flags_of(ZT) | jnp.where(flags == 0, solver_flag, 0).astype(jnp.int32)
+    flags = flag0 | flags | flags_of(coef, ZT) | jnp.where(flags == 0, solver_flag, 0).astype(jnp.int32)
     return Rollout(iae=cost[:, :2], isv=cost[:, 2:], failure=flags.astype(jnp.int32),
                    t_end=t_end.astype(x0.dtype), state0=x0, final_state=xT)
 
@@ -661,7 +787,7 @@ class BatchRunner:
 
             def local(plant, gains, traj, x0, c0, flag0):
                 return _integrate(plant, controller, gains, traj, x0, c0, flag0, axes, solver,
-                                  dtype, True)
+                                  dtype)
 
             return jax.shard_map(local, mesh=self.mesh, in_specs=specs, out_specs=spec_b,
                                  check_vma=False)(plant, gains, traj, x0, c0, flag0)

@@ -196,9 +196,9 @@ def test_gradients_equal_diffrax_rollout_gradients():
 
     v0 = jnp.concatenate([getattr(g, k) for k in keys])
 
-    def fast(v):
+    def fast(v, adjoint="checkpoint"):
         gb = jax.tree.map(lambda x: x[None], unflat(v))
-        r = fl.batched_rollout(plant, ctrl, gb, SHORT, solver=FIXED)
+        r = fl.batched_rollout(plant, ctrl, gb, SHORT, solver=FIXED, adjoint=adjoint)
         return jnp.sum(r.iae) + 1e-3 * jnp.sum(r.isv)
 
     def slow(v):
@@ -213,21 +213,69 @@ def test_gradients_equal_diffrax_rollout_gradients():
     np.testing.assert_allclose(fwd, ref, rtol=1e-7, atol=1e-9 * scale)
 
 
-@pytest.mark.slow
-def test_gradients_without_remat():
-    plant = bj.ElasticPlant(P06, 0.0)
+def _adjoint_problem(kind):
+    if kind == "elastic":
+        # Without friction: the smooth friction law's slope at v = 0 (time constant
+        # m_a v_eps / Gfc = 2 ms) is not resolved by 1-2 ms steps at each velocity reversal,
+        # so there neither gradient has converged (both do below 0.25 ms; measured).
+        plant, traj = bj.ElasticPlant(P06, 0.0, friction="none"), SHORT
+    else:  # the modular (unfused) field: a Path reference
+        plant = bj.RigidPlant(PARAMS, 0.2)
+        traj = bj.Path(lambda t: jnp.stack([-0.04 + 0.1 * t, 0.025 + 0.01 * t]), horizon=0.3)
     ctrl = bj.make_controller("smc-bs", PARAMS)
+    # A boundary layer ten times the default width (gamma/eps = 80 1/s): with the default
+    # 800 1/s the layer's time constant is about one step and the sensitivities to eps
+    # converge only below 0.25 ms, for either adjoint (measured; see BENCHMARKS.md).
     g = ctrl.default_gains(10.0, SHORT.start)
+    g = g.replace(eps=10.0 * g.eps)
     v0 = jnp.concatenate([getattr(g, k) for k in g.KEYS])
+    # three gain sets; the third fails part-way (elastic: K and beta x 20 excite the joint
+    # resonance; rigid: K and beta x 0.02 without switching cannot hold the payload)
+    bad = v0.at[0:4].multiply(20.0) if kind == "elastic" else v0.at[0:4].multiply(0.02).at[4:6].set(0.0)
+    V = jnp.stack([v0, v0 * 1.1, bad])
 
-    def J(v, remat):
-        gb = g.replace(**{k: v[None, 2 * i:2 * i + 2] for i, k in enumerate(g.KEYS)})
-        r = fl.batched_rollout(plant, ctrl, gb, SHORT, solver=FIXED, remat=remat)
-        return jnp.sum(r.iae) + 1e-3 * jnp.sum(r.isv)
+    def J(V, adjoint, dt=1e-3):
+        gb = g.replace(**{k: V[:, 2 * i:2 * i + 2] for i, k in enumerate(g.KEYS)})
+        r = fl.batched_rollout(plant, ctrl, gb, traj, solver=bj.SolverConfig(solver="tsit5", dt=dt),
+                               adjoint=adjoint)
+        # ISV: a smooth integrand. The IAE's |e| has a kink at every zero crossing of e,
+        # where the continuous adjoint's quadrature is first order (the discrete scheme's
+        # exact derivative is not): their IAE gradients agree to O(h) only.
+        return jnp.sum(r.isv, -1), r.failure
 
-    a = np.asarray(jax.jit(jax.grad(lambda v: J(v, False)))(v0))
-    b = np.asarray(jax.jit(jax.grad(lambda v: J(v, True)))(v0))
-    np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-14)
+    return J, V
+
+
+@pytest.mark.parametrize("kind", ["elastic", pytest.param("rigid-path", marks=pytest.mark.slow)])
+def test_adjoints_agree(kind):
+    """"store" and "checkpoint" are the same derivative of the discrete scheme; the
+    continuous adjoint approaches it as the step shrinks (O(h^4)), member by member, also
+    for a member that fails part-way; the failing member does not touch the others."""
+    J, V = _adjoint_problem(kind)
+    fails = np.asarray(J(V, "checkpoint")[1])
+    assert list(fails != 0) == [False, False, True]
+
+    def grad(adjoint, dt, W=V):
+        return np.asarray(jax.jit(jax.grad(lambda W: jnp.sum(J(W, adjoint, dt)[0])))(W))
+
+    dts = (2e-3, 1e-3) if kind == "elastic" else (1e-3,)
+    errs = []
+    for dt in dts:
+        disc, cont = grad("checkpoint", dt), grad("continuous", dt)
+        assert np.all(np.isfinite(disc)) and np.all(np.max(np.abs(disc), axis=1) > 0)
+        assert np.all(np.isfinite(cont))
+        errs.append(np.linalg.norm(cont - disc, axis=1) / np.linalg.norm(disc, axis=1))
+    assert np.all(errs[-1] < 1e-3) and np.all(errs[-1][:2] < 1e-6)
+    if kind == "elastic":
+        # fourth order: halving the step divides the difference by about 16 (measured 12-30)
+        assert np.all(errs[1] < errs[0] / 8)
+        np.testing.assert_allclose(grad("store", 1e-3), disc, rtol=1e-10,
+                                   atol=1e-14 * np.max(np.abs(disc)))
+    else:
+        alone = grad("continuous", 1e-3, V[:2])
+        np.testing.assert_allclose(alone, cont[:2], rtol=1e-12, atol=1e-14 * np.max(np.abs(alone)))
+    with pytest.raises(bj.ConfigError, match="adjoint"):
+        J(V, "backwards")
 
 
 def test_float32_runs_and_stays_close():
