@@ -249,7 +249,11 @@ def w_grad(cfg):
     # The reference gradient: the exact derivative of fixed-step Tsit5 at a step 32 times
     # finer than the throughput path's (its own uncertainty: the distance to the
     # continuous adjoint at that step, reported beside it).
-    ref_solver = bj.SolverConfig(solver="tsit5", dt=GRAD_REF_DT)
+    n_ref = int(np.ceil(HORIZON / GRAD_REF_DT)) + 10
+    ref_solver = bj.SolverConfig(solver="tsit5", dt=GRAD_REF_DT, max_steps=n_ref)
+    ref_run = batched_rollout(plant, ctrl, unflat(v0[None]), traj, solver=ref_solver)
+    if int(ref_run.failure[0]) != 0:
+        raise RuntimeError(f"the reference-gradient rollout failed (flags {int(ref_run.failure[0])})")
 
     def J_ref(v, adjoint):
         return jnp.sum(batched_rollout(plant, ctrl, unflat(v), traj, solver=ref_solver, adjoint=adjoint).iae)
@@ -771,11 +775,11 @@ def report(res) -> str:
              "gradient, in one reverse pass; forward mode pushes 8 tangents shared by the members). "
              "\"error\" is the relative 2-norm distance of member 0's gradient to a reference: the exact "
              f"derivative of fixed-step Tsit5 at dt = {ref['dt'] * 1e3:g} ms, itself within "
-             f"{ref['continuous_vs_discrete']:.1e} of the continuous adjoint at that step. The gradients "
-             "of every 1-2 ms method are about 1 % off, though their criteria are within 1e-4: the "
-             "smooth friction law's slope at zero velocity (time constant m_a v_eps / Gfc = 2 ms) and "
-             "the |e| kinks of the IAE are not resolved by such steps at each velocity reversal or "
-             "zero crossing. Target: at most 4x.\n")
+             f"{ref['continuous_vs_discrete']:.1e} of the continuous adjoint at that step. A gradient "
+             "is harder to get right than the criteria (all within 1.2e-4 at these steps): the smooth "
+             "friction law's slope at zero velocity (time constant m_a v_eps / Gfc = 2 ms) and the "
+             "kinks of |e| in the IAE are crossed at every velocity reversal and zero crossing, which "
+             "a 2 ms step does not resolve. Target: at most 4x.\n")
     # startup
     st = res["startup"]
     L.append("### (e) Start-up: import plus first compilation and run (batch 64, all cores)\n")
