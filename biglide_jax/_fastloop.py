@@ -514,8 +514,8 @@ def _scan_steps(advance, field, h, first, count, coef, carry, ftype, adjoint):
       derivative of the discrete scheme (``"checkpoint"``); as dt shrinks both converge
       to the same gradient (``tests/test_fastloop.py``). Per step it costs two
       linearisations of the field (at ``t_k``, shared with the next step backwards, and at
-      the midpoint, shared by two stages) and four transposes: measured 4.6-5x a forward
-      rollout against 9-10x for ``"checkpoint"``, at a similar accuracy (``BENCHMARKS.md``).
+      the midpoint, shared by two stages) and four transposes: measured 3.6-4.2x a forward
+      rollout against 9-12x for ``"checkpoint"``, at a similar accuracy (``BENCHMARKS.md``).
       A member that fails is frozen by the forward pass; its adjoint stops there too.
     """
     ks = jnp.arange(first, first + count)
@@ -607,7 +607,10 @@ def _continuous_adjoint_scan(advance, field, h, t_of, ks, coef, carry):
         mu0 = jax.tree.map(jnp.zeros_like, var)
         Fp = jnp.concatenate([Fs[:1], Fs[:-1]])  # the segment's first step has no step before it
         init = (lam_T, mu0, (mT, aT), ZT, fT)
-        (lam0, mu, _, _, _), _ = jax.lax.scan(body, init, (ks, Zs, Fs, Fp), reverse=True)
+        # Two steps per loop iteration: 3.6-3.9x a forward rollout instead of 4.8-5.0x at
+        # batch 1, 4.2x instead of 4.6-4.8x at batch 256 (3 and 4: slower; the forward
+        # scan gains nothing from unrolling, measured in BENCHMARKS.md).
+        (lam0, mu, _, _, _), _ = jax.lax.scan(body, init, (ks, Zs, Fs, Fp), reverse=True, unroll=2)
         return mu, lam0, None, None
 
     run.defvjp(fwd, bwd, symbolic_zeros=True)
