@@ -604,6 +604,9 @@ def run_all(*, quick: bool = False, reps: int = 3, scipy_runs: int = 3, c_reps: 
     res["grad"], _ = run_worker("grad", dict(cfg, methods=[f for f in fast] + [default],
                                              batches=[1] if quick else [1, 256], reps=reps),
                                 xla_flags=flags)
+    log("[bench] gradients, plain process ...")
+    res["grad_plain"], _ = run_worker("grad", dict(cfg, methods=[best_fast["method"]],
+                                                   batches=[1] if quick else [1, 256], reps=reps))
     log("[bench] start-up ...")
     with tempfile.TemporaryDirectory() as cache:
         env = dict(JAX_COMPILATION_CACHE_DIR=cache, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
@@ -756,21 +759,23 @@ def report(res) -> str:
     L.append("### (d) One gradient of IAE_x + IAE_y with respect to all 8 gains, relative to one forward rollout\n")
     gr = res["grad"]
     ref = gr["reference"]
-    L.append("| path | batch | forward (ms) | reverse mode, exact discrete (`checkpoint`) | reverse mode, "
-             "continuous adjoint | forward mode (8 tangents) |")
-    L.append("|---|---|---|---|---|---|")
+    L.append("| path | process | batch | forward (ms) | reverse mode, exact discrete (`checkpoint`) | "
+             "reverse mode, continuous adjoint | forward mode (8 tangents) |")
+    L.append("|---|---|---|---|---|---|---|")
+    runs = [("all cores", gr), ("plain", res.get("grad_plain", {}))]
 
     def cell(g, k):
         if k not in g or not isinstance(g[k], dict):
             return "-"
         return f"{g[k]['ratio']:.2f}x ({g[k]['best_s'] * 1e3:.1f} ms; error {g[k]['error_vs_reference']:.1e})"
 
-    for key, g in gr.items():
-        if key == "reference":
-            continue
-        name, n = key.rsplit("@", 1)
-        L.append(f"| {name} | {n} | {g['forward']['best_s'] * 1e3:.1f} | {cell(g, 'reverse')} | "
-                 f"{cell(g, 'continuous')} | {cell(g, 'forward_mode')} |")
+    for process, d in runs:
+        for key, g in d.items():
+            if key == "reference":
+                continue
+            name, n = key.rsplit("@", 1)
+            L.append(f"| {name} | {process} | {n} | {g['forward']['best_s'] * 1e3:.1f} | {cell(g, 'reverse')} | "
+                     f"{cell(g, 'continuous')} | {cell(g, 'forward_mode')} |")
     L.append("\nAt batch n the gradient is that of the sum over the members (each member's own "
              "gradient, in one reverse pass; forward mode pushes 8 tangents shared by the members). "
              "\"error\" is the relative 2-norm distance of member 0's gradient to a reference: the exact "
@@ -805,15 +810,20 @@ def report(res) -> str:
              f"({(x['temp_size_in_bytes'] + x['argument_size_in_bytes'] + x['output_size_in_bytes']) / mem['chunk']:.0f} "
              f"bytes per member). Peak reset with `/proc/self/clear_refs`: {mem['peak_reset']}.\n")
     L.append("### Targets\n")
-    g_best = min(min(g[m]["ratio"] for m in ("reverse", "continuous", "forward_mode") if m in g)
-                 for k, g in res["grad"].items() if k != "reference" and not k.startswith("default"))
+    cands = [(g[m]["ratio"], f"{k.replace('@', ', batch ')}, {m.replace('_', ' ')}, {process}")
+             for process, d in (("all cores", res["grad"]), ("plain", res.get("grad_plain", {})))
+             for k, g in d.items() if k != "reference" and not k.startswith("default")
+             for m in ("reverse", "continuous", "forward_mode") if m in g]
+    g_best, g_where = min(cands)
+    g_b256 = min((r for r, w in cands if "batch 256" in w), default=float("nan"))
     L.append("| target | measured | |")
     L.append("|---|---|---|")
     L.append(f"| >= 250x SciPy LSODA per rollout | {r_sp:.0f}x | {'met' if r_sp >= 250 else 'NOT met'} |")
     L.append(f"| >= 2x the scalar C loop (stretch 4x) | {r_c:.1f}x | {'met' if r_c >= 2 else 'NOT met'}"
              f"{', stretch met' if r_c >= 4 else ', stretch not met'} |")
-    L.append(f"| gradient <= 4x a forward rollout | best {g_best:.1f}x (table (d)) | "
-             f"{'met' if g_best <= 4 else 'NOT met'} |")
+    L.append(f"| gradient <= 4x a forward rollout | best {g_best:.2f}x ({g_where}); best at batch 256: "
+             f"{g_b256:.2f}x (table (d)) | {'met' if g_best <= 4 else 'NOT met'}"
+             f"{'' if g_b256 <= 4 else ' at batch 1 only' if g_best <= 4 else ''} |")
     L.append(f"| start-up <= 30 s cold, <= 5 s warm | {st['cold']['process_s']:.1f} s, {st['warm']['process_s']:.1f} s | "
              f"{'met' if st['cold']['process_s'] <= 30 and st['warm']['process_s'] <= 5 else 'NOT met'} |")
     L.append(f"| <= 1 KiB per rollout, metrics only | {mem['bytes_per_rollout']:.0f} B added per rollout | "
