@@ -1049,20 +1049,9 @@ def tuned_gains_from_dir(path, plant: str | None = None, *, as_dict: bool = Fals
 
 
 # =========================================================================== CLI
-def _num(text):
-    import argparse
-
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not math.isfinite(v):
-        raise argparse.ArgumentTypeError(f"{text!r} must be finite")
-    return v
-
-
 def add_parser(subparsers, parents=()):
     """Add ``biglide tune`` to an argparse ``subparsers`` (``parents``: e.g. ``--params``)."""
+    from .cli import _number as _num  # the CLI's finite-number argument type
     from ._plants._elastic import FRICTIONS, MEASUREMENTS
 
     sp = subparsers.add_parser(
