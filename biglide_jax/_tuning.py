@@ -107,22 +107,15 @@ class TuneConfig:
     compare: bool = True  # CMA-ES and random search (one seed each) at the tuner's budget
 
     def check(self):
-        if self.controller not in CONTROLLERS:
-            raise ConfigError(f"unknown controller {self.controller!r}; allowed: {', '.join(CONTROLLERS)}")
+        for value, what, allowed in (
+                (self.controller, "controller", CONTROLLERS), (self.plant, "plant", PLANTS),
+                (self.objective, "objective", AGGREGATIONS), (self.normalise, "normalisation", NORMALISATIONS),
+                (self.optimizer, "optimizer", OPTIMIZERS), (self.schedule, "schedule", SCHEDULES),
+                (self.grad_mode, "gradient mode", GRAD_MODES)):
+            if value not in allowed:
+                raise ConfigError(f"unknown {what} {value!r}; allowed: {', '.join(allowed)}")
         if self.controller not in FAMILIES:
             raise ConfigError(f"controller {self.controller!r} has no tuning parameterisation")
-        if self.plant not in PLANTS:
-            raise ConfigError(f"unknown plant {self.plant!r}; allowed: {', '.join(PLANTS)}")
-        if self.objective not in AGGREGATIONS:
-            raise ConfigError(f"unknown objective {self.objective!r}; allowed: {', '.join(AGGREGATIONS)}")
-        if self.normalise not in NORMALISATIONS:
-            raise ConfigError(f"unknown normalisation {self.normalise!r}; allowed: {', '.join(NORMALISATIONS)}")
-        if self.optimizer not in OPTIMIZERS:
-            raise ConfigError(f"unknown optimizer {self.optimizer!r}; allowed: {', '.join(OPTIMIZERS)}")
-        if self.schedule not in SCHEDULES:
-            raise ConfigError(f"unknown schedule {self.schedule!r}; allowed: {', '.join(SCHEDULES)}")
-        if self.grad_mode not in GRAD_MODES:
-            raise ConfigError(f"unknown gradient mode {self.grad_mode!r}; allowed: {', '.join(GRAD_MODES)}")
         if not (isinstance(self.steps, int) and self.steps >= 0):
             raise ConfigError(f"steps = {self.steps!r} must be an integer >= 0")
         if not (isinstance(self.checkpoint_every, int) and self.checkpoint_every >= 1):
