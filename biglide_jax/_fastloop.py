@@ -40,6 +40,8 @@ batch size) and spreads each chunk over the local devices (both cores of a CPU w
 
 from __future__ import annotations
 
+import dataclasses
+
 from typing import Any, NamedTuple
 
 import equinox as eqx
@@ -117,8 +119,12 @@ def _unstack(x):
     return [r.reshape(r.shape[1:]) for r in jax.lax.split(x, (1,) * x.shape[0], axis=0)]
 
 
-def _group(fn, args):
-    """``fn`` applied to several arrays in one elementwise pass (one XLA kernel)."""
+def _group(fn, args, grouped=True):
+    """``fn`` applied to several arrays in one elementwise pass (one XLA kernel), or, with
+    ``grouped=False``, to each on its own (better for reverse-mode AD: the transpose of
+    the stacking is a concatenate per pass that XLA does not fuse away)."""
+    if not grouped:
+        return [fn(a) for a in args]
     return _unstack(fn(jnp.stack(jnp.broadcast_arrays(*args))))
 
 
@@ -195,6 +201,9 @@ class _Fused(eqx.Module):
     plant: tuple = eqx.field(static=True)  # (kind, friction, measurement)
     controller: tuple = eqx.field(static=True)  # (name, sign, n_state)
     trajectory: str = eqx.field(static=True)  # "quintic" or "hold"
+    # One pass per elementwise function (forward: measured +0 to +9 %) or one call per
+    # argument (the continuous adjoint's linearisations: 10-15 % faster, BENCHMARKS.md).
+    grouped: bool = eqx.field(static=True, default=True)
 
     def __call__(self, coef: _Coef, t, z):
         kind, friction, measurement = self.plant
@@ -234,7 +243,7 @@ class _Fused(eqx.Module):
         mdp = pc["md"]
         Q = _det_poly(mdp, y, rp)
         group += [Q * Q]
-        it = iter(_group(jax.lax.rsqrt, group))
+        it = iter(_group(jax.lax.rsqrt, group, self.grouped))
         iCp = next(it)
         iyp = next(it)
         Cp = rp * iCp
@@ -273,7 +282,7 @@ class _Fused(eqx.Module):
         smooth = kind == "elastic" and friction == "smooth"
         if smooth:
             tanh_args += [dqa[0] * pc["ive"], dqa[1] * pc["ive"]]
-        th = _group(jnp.tanh, tanh_args) if tanh_args else None
+        th = _group(jnp.tanh, tanh_args, self.grouped) if tanh_args else None
         k_th = 0
         if sliding:
             if sign == "tanh":
@@ -328,7 +337,7 @@ class _Fused(eqx.Module):
                 ddqa = tuple(applied[i] * pc["ima"] for i in range(2))
             else:
                 w = [dqa[i] * pc["ivs"] for i in range(2)]
-                ex = _group(jnp.exp, [-w[0] * w[0], -w[1] * w[1]])
+                ex = _group(jnp.exp, [-w[0] * w[0], -w[1] * w[1]], self.grouped)
                 mag = tuple(pc["Gfc"] + pc["dG"] * ex[i] for i in range(2))
                 if friction == "smooth":
                     gf = tuple(mag[i] * th[k_th + i] for i in range(2))
@@ -514,9 +523,12 @@ def _scan_steps(advance, field, h, first, count, coef, carry, ftype, adjoint):
       derivative of the discrete scheme (``"checkpoint"``); as dt shrinks both converge
       to the same gradient (``tests/test_fastloop.py``). Per step it costs two
       linearisations of the field (at ``t_k``, shared with the next step backwards, and at
-      the midpoint, shared by two stages) and four transposes: measured 3.6-4.2x a forward
-      rollout against 9-12x for ``"checkpoint"``, at a similar accuracy (``BENCHMARKS.md``).
-      A member that fails is frozen by the forward pass; its adjoint stops there too.
+      the midpoint, shared by two stages), four transposes of df/dZ and two of df/dcoef;
+      up to ``_JACOBIAN_MAX_BATCH`` members df/dZ is formed explicitly instead, for all
+      points at once (:func:`_adjoint_by_jacobians`, the same numbers to rounding).
+      Measured about 2x a forward rollout at batch 1 and 3.4-4.0x at batch 256, against
+      8.6-12.7x for ``"checkpoint"``, at a similar accuracy (``BENCHMARKS.md``). A member
+      that fails is frozen by the forward pass; its adjoint stops there too.
     """
     ks = jnp.arange(first, first + count)
 
@@ -531,6 +543,73 @@ def _scan_steps(advance, field, h, first, count, coef, carry, ftype, adjoint):
 
         return jax.lax.scan(jax.checkpoint(step) if adjoint == "checkpoint" else step, carry, ks)[0]
     return _continuous_adjoint_scan(advance, field, h, t_of, ks, coef, carry)
+
+
+# Up to this batch size the continuous adjoint forms df/dZ explicitly (vectorised over
+# all points, forward mode) and runs its reverse loop on small matrix-vector products;
+# above it, the loop transposes the field at each point. A small batch's reverse loop is
+# bound by the number of kernels per step, a large one's by arithmetic, which the
+# explicit Jacobians multiply (8 directions per point): measured 1.9-2.0x a forward
+# rollout against 3.6-3.7x at batch 1, 2.1-2.2x against 2.8x at 8, 3.9-4.1x against
+# 3.3-3.4x at 16 (BENCHMARKS.md).
+_JACOBIAN_MAX_BATCH = 8
+
+
+def _adjoint_by_jacobians(f, var, h, ts, t_T, Zs, ZT, alive, ok_pt, ok_mid, ok_T, lam_T, safe):
+    """The continuous adjoint of :func:`_continuous_adjoint_scan` (the same scheme, the same
+    points, the same masking) with df/dZ formed explicitly.
+
+    All the linearisation points are known before the reverse loop starts (the stored
+    states and their Hermite midpoints), so their Jacobians come from one forward-mode
+    pass vectorised over points and members; the loop then applies them to lambda as
+    small dense products, and the coefficients' cotangent is one reverse pass over all
+    points after it, on the stage cotangents the loop hands out.
+    """
+    count, n_rows, B = Zs.shape
+    n_z = n_rows - 4  # the last four rows (the criteria) do not enter the field
+
+    def field_at(v, t, Z):
+        return jax.vmap(lambda t_, Z_: f(v, t_, Z_))(t, Z)
+
+    P = jnp.concatenate([safe(Zs, ok_pt), safe(ZT, ok_T)[None]])  # (count + 1, rows, B)
+    tP = jnp.concatenate([ts, t_T[None]])
+    fP = field_at(var, tP, P)
+    Z_next = jnp.concatenate([Zs[1:], ZT[None]])
+    Zm = safe(0.5 * (Zs + Z_next) + (0.125 * h) * (fP[:-1] - fP[1:]), ok_mid)  # cubic Hermite
+    tm = ts + 0.5 * h
+    basis = jnp.broadcast_to(jnp.eye(n_rows, dtype=Zs.dtype)[:n_z, :, None], (n_z, n_rows, B))
+
+    def jac(t, Z):
+        """J[r, :, b] = d f(t, Z)[:, b] / d Z[r, b] for the rows r that enter the field."""
+        return jax.vmap(lambda dZ: jax.jvp(lambda Z_: f(var, t, Z_), (Z,), (dZ,))[1])(basis)
+
+    JP = jax.vmap(jac)(tP, P)
+    JM = jax.vmap(jac)(tm, Zm)
+    pad = jnp.zeros((n_rows - n_z, B), Zs.dtype)
+
+    def T(J, u):  # (df/dZ)^T u
+        return jnp.concatenate([jnp.sum(J * u[None], axis=1), pad])
+
+    def body(c, x):
+        lam, lam_m, a1 = c
+        J0, Jm, live, ok0 = x
+        u2 = lam_m + (0.5 * h) * a1
+        a2 = T(Jm, u2)
+        u3 = lam_m + (0.5 * h) * a2
+        a3 = T(Jm, u3)
+        u4 = lam_m + h * a3
+        a4 = T(J0, u4)
+        lam0 = jnp.where(live[None, :], lam + (h / 6.0) * (a1 + 2.0 * a2 + 2.0 * a3 + a4), lam)
+        lam0_m = jnp.where(ok0[None, :], lam0, 0.0)
+        return (lam0, lam0_m, T(J0, lam0_m)), ((h / 6.0) * (u4 + lam0_m), (h / 3.0) * (u2 + u3))
+
+    lam_Tm = jnp.where(ok_T[None, :], lam_T, 0.0)
+    (lam0, lam_m0, _), (C, Cm) = jax.lax.scan(body, (lam_T, lam_Tm, T(JP[-1], lam_Tm)),
+                                              (JP[:-1], JM, alive, ok_pt), reverse=True)
+    # the last iteration's "next stage 1" belongs to no step of this segment
+    C = jnp.concatenate([C.at[0].add(-(h / 6.0) * lam_m0), (h / 6.0) * lam_Tm[None]])
+    _, vjp = jax.vjp(lambda v: (field_at(v, tP, P), field_at(v, tm, Zm)), var)
+    return vjp((C, Cm))[0], lam0, None, None
 
 
 def _continuous_adjoint_scan(advance, field, h, t_of, ks, coef, carry):
@@ -553,10 +632,10 @@ def _continuous_adjoint_scan(advance, field, h, t_of, ks, coef, carry):
         perturbed["d"] = jax.tree.map(lambda x: x.perturbed, d)
         d, Z0, f0, te0 = jax.tree.map(lambda x: x.value, (d, Z0, f0, te0))
         out, (Zs, Fs) = scan(d, (Z0, f0, te0))
-        return out, (d, Zs, Fs, out[0])
+        return out, (d, Zs, Fs, out[0], out[1])
 
     def bwd(res, g):
-        d, Zs, Fs, ZT = res
+        d, Zs, Fs, ZT, FT = res
         lam_T = g[0]
         if isinstance(lam_T, jax.custom_derivatives.SymbolicZero):
             lam_T = jnp.zeros(lam_T.shape, lam_T.dtype)
@@ -565,52 +644,90 @@ def _continuous_adjoint_scan(advance, field, h, t_of, ks, coef, carry):
         def f(v, t, Z):
             return field(eqx.combine(eqx.combine(v, const), static), t, Z)
 
-        # A member frozen (failed) before a step gets zero cotangents there, so it adds
-        # nothing to mu and its lambda stays; where its state may be non-finite it is
-        # replaced by the segment's (finite) start, so a zero cotangent never meets an inf.
-        Z_safe = Zs[0]
-
         def lin(t, Z):
-            """f(t, Z) and its VJP (one linearisation, applied to several cotangents)."""
+            """f(t, Z) and its VJP (one linearisation, several uses). A use that keeps only
+            one of the two cotangents (for the coefficients, for Z) costs only its part:
+            XLA removes the other."""
             return jax.vjp(lambda v, Z_: f(v, t, Z_), var, Z)
 
-        # Iteration k runs step k backwards (t_k + h -> t_k). Its last stage and the first
-        # stage of step k - 1 sit at the same point (t_k, Z_k): one linearisation serves
-        # both, so a step costs two linearisations (Z_k and the midpoint) and four
-        # transposes. Fp (step k - 1's flags) masks the stage done for step k - 1.
+        def dZ(vjp, u):
+            return vjp(u)[1]
+
+        def dcoef(vjp, u):
+            return vjp(u)[0]
+
+        # Masking. A member frozen (failed) before step k has lambda constant across it
+        # and adds nothing to mu. Rather than masking every stage's cotangent (measured
+        # 17 % of the gradient at batch 256), lambda is masked once where it enters a
+        # step's stages (``lam_m``: zero for a frozen member, so all its stage cotangents
+        # are zero) and restored once at the step's end. That needs finite linearisation
+        # points: a frozen member's state, and a state flagged non-finite (a member that
+        # blew up; its last step's adjoint is then not meaningful), is replaced by the
+        # segment's (finite) start, so that a zero cotangent never meets an inf.
+        Z_safe = Zs[0]
+
+        def safe(Z, ok):
+            return jnp.where(ok[..., None, :], Z, Z_safe)
+
+        Fp = jnp.concatenate([Fs[:1], Fs[:-1]])  # the segment's first step has no step before it
+        Fn = jnp.concatenate([Fs[1:], FT[None]])  # the flags after each step
+        finite_end = (Fn & FLAG_NONFINITE) == 0
+        ok_pt = (Fp == 0) & ((Fs & FLAG_NONFINITE) == 0)  # Z_k: step k - 1's last stage
+        ok_mid = (Fs == 0) & finite_end  # step k's midpoint
+        t_T = t_of(ks[-1]) + h
+        ok_T = (Fs[-1] == 0) & ((FT & FLAG_NONFINITE) == 0)
+        B = ZT.shape[-1]
+        if B <= _JACOBIAN_MAX_BATCH:
+            return _adjoint_by_jacobians(f, var, h, t_of(ks), t_T, Zs, ZT, Fs == 0, ok_pt, ok_mid,
+                                         ok_T, lam_T, safe)
+
+        # Iteration k runs step k backwards (t_k + h -> t_k) with RK4 on lambda. Its last
+        # stage and the first stage of step k - 1 sit at the same point (t_k, Z_k): one
+        # linearisation serves both, so a step costs two linearisations (Z_k and the
+        # midpoint) and four transposes of df/dZ only. The coefficients' cotangent
+        # mu = int (df/dcoef)^T lambda dt is linear in the stage cotangents, so it takes
+        # one transpose of df/dcoef per point, on the sum of the stage cotangents there
+        # with their RK4 weights (measured 12-17 % faster than a joint transpose per stage).
         def body(c, x):
-            lam, mu, a1, Z1, f1 = c  # lambda at t_k + h, step k's first stage, Z and f there
-            k, Z0, F0, Fp = x
+            # lambda at t_k + h, the same masked by step k's flags, the coefficients'
+            # cotangent so far, step k's first stage (df/dZ^T lam_m at t_k + h), and
+            # Z, f at t_k + h
+            lam, lam_m, mu, a1, Z1, f1 = c
+            k, Z0, F0, ok0, okm = x
             t0 = t_of(k)
             alive = (F0 == 0)[None, :]
-            alive_p = (Fp == 0)[None, :]
-            f0, vjp0 = lin(t0, jnp.where(alive_p, Z0, Z_safe))
+            f0, vjp0 = lin(t0, safe(Z0, ok0))
+            Zm = safe(0.5 * (Z0 + Z1) + (0.125 * h) * (f0 - f1), okm)  # cubic Hermite at t_k + h/2
+            _, vjpm = lin(t0 + 0.5 * h, Zm)
+            u2 = lam_m + (0.5 * h) * a1
+            a2 = dZ(vjpm, u2)
+            u3 = lam_m + (0.5 * h) * a2
+            a3 = dZ(vjpm, u3)
+            u4 = lam_m + h * a3
+            a4 = dZ(vjp0, u4)
+            lam0 = jnp.where(alive, lam + (h / 6.0) * (a1 + 2.0 * a2 + 2.0 * a3 + a4), lam)
+            lam0_m = jnp.where(ok0[None, :], lam0, 0.0)
+            # f's cotangents at the midpoint (stages 2 and 3) and at (t_k, Z_k) (this
+            # step's stage 4 and the next one's stage 1), with their RK4 weights
+            mu = jax.tree.map(lambda acc, x1, x2: acc + x1 + x2, mu,
+                              dcoef(vjpm, (h / 3.0) * (u2 + u3)), dcoef(vjp0, (h / 6.0) * (u4 + lam0_m)))
+            return (lam0, lam0_m, mu, dZ(vjp0, lam0_m), Z0, f0), None
 
-            def stage(vjp, u, live):
-                mu_i, a_i = vjp(jnp.where(live, u, 0.0))
-                return mu_i, jnp.where(live, a_i, 0.0)
-
-            m1, a1 = a1
-            Zm = 0.5 * (Z0 + Z1) + (0.125 * h) * (f0 - f1)  # cubic Hermite at t_k + h/2
-            _, vjpm = lin(t0 + 0.5 * h, jnp.where(alive, Zm, Z_safe))
-            m2, a2 = stage(vjpm, lam + (0.5 * h) * a1, alive)
-            m3, a3 = stage(vjpm, lam + (0.5 * h) * a2, alive)
-            m4, a4 = stage(vjp0, lam + h * a3, alive)
-            lam0 = lam + (h / 6.0) * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
-            mu = jax.tree.map(lambda acc, x1, x2, x3, x4: acc + (h / 6.0) * (x1 + 2.0 * x2 + 2.0 * x3 + x4),
-                              mu, m1, m2, m3, m4)
-            return (lam0, mu, stage(vjp0, lam0, alive_p), Z0, f0), None
-
-        t_T = t_of(ks[-1]) + h
-        fT, vjpT = lin(t_T, ZT)
-        mT, aT = vjpT(jnp.where((Fs[-1] == 0)[None, :], lam_T, 0.0))
-        mu0 = jax.tree.map(jnp.zeros_like, var)
-        Fp = jnp.concatenate([Fs[:1], Fs[:-1]])  # the segment's first step has no step before it
-        init = (lam_T, mu0, (mT, aT), ZT, fT)
-        # Two steps per loop iteration: 3.6-3.9x a forward rollout instead of 4.8-5.0x at
-        # batch 1, 4.2x instead of 4.6-4.8x at batch 256 (3 and 4: slower; the forward
-        # scan gains nothing from unrolling, measured in BENCHMARKS.md).
-        (lam0, mu, _, _, _), _ = jax.lax.scan(body, init, (ks, Zs, Fs, Fp), reverse=True, unroll=2)
+        Z_Ts = safe(ZT, ok_T)
+        fT, vjpT = lin(t_T, Z_Ts)
+        lam_Tm = jnp.where(ok_T[None, :], lam_T, 0.0)
+        mu_T, a_T = vjpT(lam_Tm)
+        mu_T = jax.tree.map(lambda x: (h / 6.0) * x, mu_T)
+        init = (lam_T, lam_Tm, mu_T, a_T, ZT, fT)
+        # Two steps per loop iteration below batch 128 (batch 32: 3.2x a forward rollout
+        # against 3.6x), one from there (batch 256: 4.0x against 4.4x with 512-bit
+        # vectors, equal without; measured in BENCHMARKS.md).
+        (lam0, lam_m0, mu, _, _, _), _ = jax.lax.scan(
+            body, init, (ks, Zs, Fs, ok_pt, ok_mid), reverse=True, unroll=2 if B < 128 else 1)
+        # The last iteration's "next stage 1" (lam_m0 at t_0) belongs to no step of this
+        # segment: its share of mu comes out again (one linearisation, outside the loop).
+        _, vjp_0 = lin(t_of(ks[0]), safe(Zs[0], ok_pt[0]))
+        mu = jax.tree.map(jnp.subtract, mu, dcoef(vjp_0, (h / 6.0) * lam_m0))
         return mu, lam0, None, None
 
     run.defvjp(fwd, bwd, symbolic_zeros=True)
@@ -649,9 +766,14 @@ def _integrate(plant, controller, gains, trajectory, x0, c0, flag0, axes, solver
         coef = cast(_prepare(plant, controller, gains, trajectory))
         fused = _fused_for(plant, controller, trajectory)
 
-        def field(coef, t, Z):
-            out = fused(coef, t, tuple(_unstack(Z)))
-            return jnp.stack(jnp.broadcast_arrays(*out)).astype(Z.dtype)
+        def stacked(fused):
+            def field(coef, t, Z):
+                out = fused(coef, t, tuple(_unstack(Z)))
+                return jnp.stack(jnp.broadcast_arrays(*out)).astype(Z.dtype)
+            return field
+
+        field = stacked(fused)
+        field_adjoint = stacked(dataclasses.replace(fused, grouped=False))
 
         def flags_of(coef, Z):
             return _flags(plant, coef.plant, tuple(_unstack(Z)[:n_x]))
@@ -667,6 +789,8 @@ def _integrate(plant, controller, gains, trajectory, x0, c0, flag0, axes, solver
 
         def field(coef, t, Z):
             return vfield(t, Z, *coef)
+
+        field_adjoint = field
 
         def flags_of(coef, Z):
             return _generic_flags(coef[0], pa, Z[:n_x])
@@ -703,7 +827,7 @@ def _integrate(plant, controller, gains, trajectory, x0, c0, flag0, axes, solver
         elif count == 1 and first == 0:
             carry = advance(coef, carry, jnp.asarray(0.0, ftype), h)
         else:
-            carry = _scan_steps(advance, field, h, first, count, coef, carry, ftype, adjoint)
+            carry = _scan_steps(advance, field_adjoint, h, first, count, coef, carry, ftype, adjoint)
     ZT, flags, t_end = carry
     xT = jnp.stack([ZT[i] for i in range(n_x)], axis=-1).astype(x0.dtype)
     cost = jnp.stack([ZT[n_x + n_c + i] for i in range(4)], axis=-1).astype(x0.dtype)

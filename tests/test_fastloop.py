@@ -278,6 +278,36 @@ def test_adjoints_agree(kind):
         J(V, "backwards")
 
 
+def test_continuous_adjoint_jacobian_and_transpose_paths_agree(monkeypatch):
+    """The two implementations of the continuous adjoint (explicit df/dZ for small batches,
+    transposes of the field above ``_JACOBIAN_MAX_BATCH``) compute the same scheme: equal
+    to rounding, for per-member gains and a shared plant coefficient (the payload), with
+    a member that fails part-way, and neither leaks the failure into the others."""
+    ctrl = bj.make_controller("smc-bs", PARAMS)
+    g = ctrl.default_gains(10.0, SHORT.start)
+    v0 = jnp.concatenate([getattr(g, k) for k in g.KEYS])
+    V = jnp.stack([v0, v0 * 1.1, v0.at[0:4].multiply(20.0)])
+
+    def J(V, dm):
+        gb = g.replace(**{k: V[:, 2 * i:2 * i + 2] for i, k in enumerate(g.KEYS)})
+        r = fl.batched_rollout(bj.ElasticPlant(P06, dm), ctrl, gb, SHORT,
+                               solver=bj.SolverConfig(solver="tsit5", dt=2e-3), adjoint="continuous")
+        return jnp.sum(r.iae) + 1e-3 * jnp.sum(r.isv), r.failure
+
+    assert list(np.asarray(J(V, 0.0)[1]) != 0) == [False, False, True]
+    grads = {}
+    for limit in (0, 100):
+        monkeypatch.setattr(fl, "_JACOBIAN_MAX_BATCH", limit)
+        grads[limit] = jax.tree.map(np.asarray, jax.jit(jax.grad(lambda V, dm: J(V, dm)[0], argnums=(0, 1)))(V, 0.05))
+    for a, b in zip(grads[0], grads[100]):
+        assert np.all(np.isfinite(a)) and np.max(np.abs(a)) > 0
+        np.testing.assert_allclose(b, a, rtol=1e-9, atol=1e-12 * np.max(np.abs(a)))
+    # the failing member's gradient does not touch the others': they equal a batch of two
+    monkeypatch.setattr(fl, "_JACOBIAN_MAX_BATCH", 0)
+    two = np.asarray(jax.jit(jax.grad(lambda V: J(V, 0.05)[0]))(V[:2]))
+    np.testing.assert_allclose(two, grads[0][0][:2], rtol=1e-9, atol=1e-12 * np.max(np.abs(two)))
+
+
 def test_float32_runs_and_stays_close():
     plant = bj.ElasticPlant(P06, 0.0)
     ctrl = bj.make_controller("smc-bs", PARAMS)
