@@ -602,11 +602,11 @@ def run_all(*, quick: bool = False, reps: int = 3, scipy_runs: int = 3, c_reps: 
     best_fast = _best_fast(res)
     log("[bench] gradients ...")
     res["grad"], _ = run_worker("grad", dict(cfg, methods=[f for f in fast] + [default],
-                                             batches=[1] if quick else [1, 256], reps=reps),
+                                             batches=[1] if quick else [1, 8, 256], reps=reps),
                                 xla_flags=flags)
     log("[bench] gradients, plain process ...")
     res["grad_plain"], _ = run_worker("grad", dict(cfg, methods=[best_fast["method"]],
-                                                   batches=[1] if quick else [1, 256], reps=reps))
+                                                   batches=[1] if quick else [1, 8, 256], reps=reps))
     log("[bench] start-up ...")
     with tempfile.TemporaryDirectory() as cache:
         env = dict(JAX_COMPILATION_CACHE_DIR=cache, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
@@ -784,7 +784,9 @@ def report(res) -> str:
              "is harder to get right than the criteria (all within 1.2e-4 at these steps): the smooth "
              "friction law's slope at zero velocity (time constant m_a v_eps / Gfc = 2 ms) and the "
              "kinks of |e| in the IAE are crossed at every velocity reversal and zero crossing, which "
-             "a 2 ms step does not resolve. Target: at most 4x.\n")
+             "a 2 ms step does not resolve. The continuous adjoint forms df/dZ explicitly up to "
+             "batch 8 and transposes the field per point above (`_fastloop._JACOBIAN_MAX_BATCH`). "
+             "Target: at most 4x.\n")
     # startup
     st = res["startup"]
     L.append("### (e) Start-up: import plus first compilation and run (batch 64, all cores)\n")
@@ -814,16 +816,21 @@ def report(res) -> str:
              for process, d in (("all cores", res["grad"]), ("plain", res.get("grad_plain", {})))
              for k, g in d.items() if k != "reference" and not k.startswith("default")
              for m in ("reverse", "continuous", "forward_mode") if m in g]
-    g_best, g_where = min(cands)
-    g_b256 = min((r for r, w in cands if "batch 256" in w), default=float("nan"))
+    best_at = {}
+    for r, w in cands:
+        n = int(w.split("batch ")[1].split(",")[0])
+        best_at[n] = min(best_at.get(n, (r, w)), (r, w))
+    g_best, g_where = best_at.get(1, min(cands))
+    others = ", ".join(f"batch {n}: {best_at[n][0]:.2f}x" for n in sorted(best_at) if n != 1)
+    unmet = [n for n in sorted(best_at) if best_at[n][0] > 4]
     L.append("| target | measured | |")
     L.append("|---|---|---|")
     L.append(f"| >= 250x SciPy LSODA per rollout | {r_sp:.0f}x | {'met' if r_sp >= 250 else 'NOT met'} |")
     L.append(f"| >= 2x the scalar C loop (stretch 4x) | {r_c:.1f}x | {'met' if r_c >= 2 else 'NOT met'}"
              f"{', stretch met' if r_c >= 4 else ', stretch not met'} |")
-    L.append(f"| gradient <= 4x a forward rollout | best {g_best:.2f}x ({g_where}); best at batch 256: "
-             f"{g_b256:.2f}x (table (d)) | {'met' if g_best <= 4 else 'NOT met'}"
-             f"{'' if g_b256 <= 4 else ' at batch 1 only' if g_best <= 4 else ''} |")
+    L.append(f"| gradient <= 4x a forward rollout | one rollout: {g_best:.2f}x ({g_where}); best at "
+             f"{others or 'no other batch'} (table (d)) | {'met' if g_best <= 4 else 'NOT met'}"
+             f"{(', not at batch ' + ', '.join(map(str, unmet))) if unmet and g_best <= 4 else ''} |")
     L.append(f"| start-up <= 30 s cold, <= 5 s warm | {st['cold']['process_s']:.1f} s, {st['warm']['process_s']:.1f} s | "
              f"{'met' if st['cold']['process_s'] <= 30 and st['warm']['process_s'] <= 5 else 'NOT met'} |")
     L.append(f"| <= 1 KiB per rollout, metrics only | {mem['bytes_per_rollout']:.0f} B added per rollout | "
@@ -879,9 +886,9 @@ def add_parser(subparsers):
 def cmd_bench(args) -> int:
     log = lambda msg: print(msg, file=sys.stderr, flush=True)  # noqa: E731
     res = run_all(quick=args.quick, reps=args.reps, scipy_runs=args.scipy_runs, log=log)
-    body = report(res)
-    if args.json:
+    if args.json:  # first: the measurements survive a failure of the report
         pathlib.Path(args.json).write_text(json.dumps(res, indent=1))
+    body = report(res)
     if args.no_write:
         print(body)
     else:

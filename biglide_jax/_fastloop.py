@@ -555,6 +555,24 @@ def _scan_steps(advance, field, h, first, count, coef, carry, ftype, adjoint):
 _JACOBIAN_MAX_BATCH = 8
 
 
+def _adjoint_rk4_step(h, lam, lam_m, a1, T0, Tm, live):
+    """One classical RK4 step of d lambda/dt = -(df/dZ)^T lambda from t + h down to t.
+
+    ``lam`` is lambda(t + h), ``lam_m`` the same with frozen members zeroed, ``a1`` the
+    first stage (df/dZ^T lam_m at t + h); ``T0`` and ``Tm`` apply df/dZ^T at t and at the
+    midpoint. Returns lambda(t) (unchanged where not ``live``) and the stage cotangents
+    u2, u3, u4, from which the coefficients' cotangent follows.
+    """
+    u2 = lam_m + (0.5 * h) * a1
+    a2 = Tm(u2)
+    u3 = lam_m + (0.5 * h) * a2
+    a3 = Tm(u3)
+    u4 = lam_m + h * a3
+    a4 = T0(u4)
+    lam0 = jnp.where(live, lam + (h / 6.0) * (a1 + 2.0 * a2 + 2.0 * a3 + a4), lam)
+    return lam0, (u2, u3, u4)
+
+
 def _adjoint_by_jacobians(f, var, h, ts, t_T, Zs, ZT, alive, ok_pt, ok_mid, ok_T, lam_T, safe):
     """The continuous adjoint of :func:`_continuous_adjoint_scan` (the same scheme, the same
     points, the same masking) with df/dZ formed explicitly.
@@ -593,13 +611,8 @@ def _adjoint_by_jacobians(f, var, h, ts, t_T, Zs, ZT, alive, ok_pt, ok_mid, ok_T
     def body(c, x):
         lam, lam_m, a1 = c
         J0, Jm, live, ok0 = x
-        u2 = lam_m + (0.5 * h) * a1
-        a2 = T(Jm, u2)
-        u3 = lam_m + (0.5 * h) * a2
-        a3 = T(Jm, u3)
-        u4 = lam_m + h * a3
-        a4 = T(J0, u4)
-        lam0 = jnp.where(live[None, :], lam + (h / 6.0) * (a1 + 2.0 * a2 + 2.0 * a3 + a4), lam)
+        lam0, (u2, u3, u4) = _adjoint_rk4_step(h, lam, lam_m, a1, lambda u: T(J0, u),
+                                                lambda u: T(Jm, u), live[None, :])
         lam0_m = jnp.where(ok0[None, :], lam0, 0.0)
         return (lam0, lam0_m, T(J0, lam0_m)), ((h / 6.0) * (u4 + lam0_m), (h / 3.0) * (u2 + u3))
 
@@ -699,13 +712,8 @@ def _continuous_adjoint_scan(advance, field, h, t_of, ks, coef, carry):
             f0, vjp0 = lin(t0, safe(Z0, ok0))
             Zm = safe(0.5 * (Z0 + Z1) + (0.125 * h) * (f0 - f1), okm)  # cubic Hermite at t_k + h/2
             _, vjpm = lin(t0 + 0.5 * h, Zm)
-            u2 = lam_m + (0.5 * h) * a1
-            a2 = dZ(vjpm, u2)
-            u3 = lam_m + (0.5 * h) * a2
-            a3 = dZ(vjpm, u3)
-            u4 = lam_m + h * a3
-            a4 = dZ(vjp0, u4)
-            lam0 = jnp.where(alive, lam + (h / 6.0) * (a1 + 2.0 * a2 + 2.0 * a3 + a4), lam)
+            lam0, (u2, u3, u4) = _adjoint_rk4_step(h, lam, lam_m, a1, lambda u: dZ(vjp0, u),
+                                                    lambda u: dZ(vjpm, u), alive)
             lam0_m = jnp.where(ok0[None, :], lam0, 0.0)
             # f's cotangents at the midpoint (stages 2 and 3) and at (t_k, Z_k) (this
             # step's stage 4 and the next one's stage 1), with their RK4 weights

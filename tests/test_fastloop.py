@@ -269,9 +269,9 @@ def test_adjoints_agree(kind):
     if kind == "elastic":
         # fourth order: halving the step divides the difference by about 16 (measured 12-30)
         assert np.all(errs[1] < errs[0] / 8)
+    else:  # (here, in the slow variant, to keep the default suite short)
         np.testing.assert_allclose(grad("store", 1e-3), disc, rtol=1e-10,
                                    atol=1e-14 * np.max(np.abs(disc)))
-    else:
         alone = grad("continuous", 1e-3, V[:2])
         np.testing.assert_allclose(alone, cont[:2], rtol=1e-12, atol=1e-14 * np.max(np.abs(alone)))
     with pytest.raises(bj.ConfigError, match="adjoint"):
@@ -294,18 +294,21 @@ def test_continuous_adjoint_jacobian_and_transpose_paths_agree(monkeypatch):
                                solver=bj.SolverConfig(solver="tsit5", dt=2e-3), adjoint="continuous")
         return jnp.sum(r.iae) + 1e-3 * jnp.sum(r.isv), r.failure
 
-    assert list(np.asarray(J(V, 0.0)[1]) != 0) == [False, False, True]
-    grads = {}
+    grads, fns = {}, {}
     for limit in (0, 100):
         monkeypatch.setattr(fl, "_JACOBIAN_MAX_BATCH", limit)
-        grads[limit] = jax.tree.map(np.asarray, jax.jit(jax.grad(lambda V, dm: J(V, dm)[0], argnums=(0, 1)))(V, 0.05))
+        fns[limit] = jax.jit(jax.grad(J, argnums=(0, 1), has_aux=True))  # traced on first call
+        grads[limit], fails = jax.tree.map(np.asarray, fns[limit](V, 0.05))
+        assert list(fails != 0) == [False, False, True]
     for a, b in zip(grads[0], grads[100]):
         assert np.all(np.isfinite(a)) and np.max(np.abs(a)) > 0
         np.testing.assert_allclose(b, a, rtol=1e-9, atol=1e-12 * np.max(np.abs(a)))
-    # the failing member's gradient does not touch the others': they equal a batch of two
-    monkeypatch.setattr(fl, "_JACOBIAN_MAX_BATCH", 0)
-    two = np.asarray(jax.jit(jax.grad(lambda V: J(V, 0.05)[0]))(V[:2]))
-    np.testing.assert_allclose(two, grads[0][0][:2], rtol=1e-9, atol=1e-12 * np.max(np.abs(two)))
+    # The failing member does not touch the others: another failing third member (same
+    # compiled program) leaves their gradients as they were.
+    for limit, fn in fns.items():
+        (other, _), fails = jax.tree.map(np.asarray, fn(V.at[2].set(v0.at[0:4].multiply(30.0)), 0.05))
+        assert fails[2] != 0
+        np.testing.assert_allclose(other[:2], grads[limit][0][:2], rtol=1e-12, atol=0)
 
 
 def test_float32_runs_and_stays_close():
