@@ -41,7 +41,6 @@ batch size) and spreads each chunk over the local devices (both cores of a CPU w
 from __future__ import annotations
 
 import dataclasses
-
 from typing import Any, NamedTuple
 
 import equinox as eqx

@@ -246,11 +246,15 @@ def _adjoint_problem(kind):
     return J, V
 
 
-@pytest.mark.parametrize("kind", ["elastic", pytest.param("rigid-path", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("kind", ["elastic", pytest.param("elastic-order", marks=pytest.mark.slow),
+                                  pytest.param("rigid-path", marks=pytest.mark.slow)])
 def test_adjoints_agree(kind):
     """"store" and "checkpoint" are the same derivative of the discrete scheme; the
-    continuous adjoint approaches it as the step shrinks (O(h^4)), member by member, also
-    for a member that fails part-way; the failing member does not touch the others."""
+    continuous adjoint approaches it as the step shrinks (O(h^4): "elastic-order"), member
+    by member, also for a member that fails part-way; the failing member does not touch
+    the others ("rigid-path")."""
+    order = kind == "elastic-order"
+    kind = "elastic" if order else kind
     J, V = _adjoint_problem(kind)
     fails = np.asarray(J(V, "checkpoint")[1])
     assert list(fails != 0) == [False, False, True]
@@ -258,7 +262,7 @@ def test_adjoints_agree(kind):
     def grad(adjoint, dt, W=V):
         return np.asarray(jax.jit(jax.grad(lambda W: jnp.sum(J(W, adjoint, dt)[0])))(W))
 
-    dts = (2e-3, 1e-3) if kind == "elastic" else (1e-3,)
+    dts = (2e-3, 1e-3) if order else (1e-3,)
     errs = []
     for dt in dts:
         disc, cont = grad("checkpoint", dt), grad("continuous", dt)
@@ -266,10 +270,10 @@ def test_adjoints_agree(kind):
         assert np.all(np.isfinite(cont))
         errs.append(np.linalg.norm(cont - disc, axis=1) / np.linalg.norm(disc, axis=1))
     assert np.all(errs[-1] < 1e-3) and np.all(errs[-1][:2] < 1e-6)
-    if kind == "elastic":
+    if order:
         # fourth order: halving the step divides the difference by about 16 (measured 12-30)
         assert np.all(errs[1] < errs[0] / 8)
-    else:  # (here, in the slow variant, to keep the default suite short)
+    elif kind != "elastic":  # (in a slow variant, to keep the default suite short)
         np.testing.assert_allclose(grad("store", 1e-3), disc, rtol=1e-10,
                                    atol=1e-14 * np.max(np.abs(disc)))
         alone = grad("continuous", 1e-3, V[:2])
