@@ -1,6 +1,6 @@
 """Run the throughput benchmark of issue 6 and write BENCHMARKS.md (``biglide bench``).
 
-    python benchmarks/run.py            # full run, about 5-8 minutes on 2 cores
+    python benchmarks/run.py            # full run, about 8-10 minutes on 2 cores
     python benchmarks/run.py --quick    # batches 1 and 64 only
 
 The benchmark itself lives in ``biglide_jax/_bench.py`` (so that ``biglide bench`` works

@@ -842,7 +842,7 @@ def report(res) -> str:
     L.append("")
     L.append("### Reproduce\n")
     L.append("```bash\n. .venv/bin/activate\npython benchmarks/run.py            # or: biglide bench "
-             "(about 5-8 min; writes BENCHMARKS.md)\npython benchmarks/run.py --quick    # batches 1 "
+             "(about 8-10 min; writes BENCHMARKS.md)\npython benchmarks/run.py --quick    # batches 1 "
              "and 64 only, a smoke test\n" + c["build"].split("  (")[0] + "   # what the C baseline is "
              "built with\n```\n")
     L.append(f"C build: `{c['build']}`.\n")
