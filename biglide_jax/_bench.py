@@ -306,10 +306,6 @@ def w_grad(cfg):
                     g0 = np.asarray(val).reshape(n, -1)[0] if name != "forward_mode" else np.asarray(val) / n
                     row[name]["error_vs_reference"] = rel_err(g0)
                     row[name]["ratio"] = best / row["forward"]["best_s"]
-            row["ratio_reverse"] = row["reverse"]["ratio"]
-            row["ratio_forward_mode"] = row["forward_mode"]["ratio"]
-            if "continuous" in row:
-                row["ratio_continuous"] = row["continuous"]["ratio"]
             out[f"{method['name']}@{n}"] = row
             print(f"[bench] grad {method['name']} batch {n}: " + ", ".join(
                 f"{k} {row[k]['ratio']:.2f}x (error {row[k]['error_vs_reference']:.1e})" for k in modes),
@@ -812,15 +808,17 @@ def report(res) -> str:
              f"({(x['temp_size_in_bytes'] + x['argument_size_in_bytes'] + x['output_size_in_bytes']) / mem['chunk']:.0f} "
              f"bytes per member). Peak reset with `/proc/self/clear_refs`: {mem['peak_reset']}.\n")
     L.append("### Targets\n")
-    cands = [(g[m]["ratio"], f"{k.replace('@', ', batch ')}, {m.replace('_', ' ')}, {process}")
-             for process, d in (("all cores", res["grad"]), ("plain", res.get("grad_plain", {})))
-             for k, g in d.items() if k != "reference" and not k.startswith("default")
-             for m in ("reverse", "continuous", "forward_mode") if m in g]
-    best_at = {}
-    for r, w in cands:
-        n = int(w.split("batch ")[1].split(",")[0])
-        best_at[n] = min(best_at.get(n, (r, w)), (r, w))
-    g_best, g_where = best_at.get(1, min(cands))
+    best_at = {}  # batch -> (best ratio, where)
+    for process, d in (("all cores", res["grad"]), ("plain", res.get("grad_plain", {}))):
+        for k, g in d.items():
+            if k == "reference" or k.startswith("default"):
+                continue
+            n = int(k.rsplit("@", 1)[1])
+            for m in ("reverse", "continuous", "forward_mode"):
+                if m in g:
+                    cand = (g[m]["ratio"], f"{k.replace('@', ', batch ')}, {m.replace('_', ' ')}, {process}")
+                    best_at[n] = min(best_at.get(n, cand), cand)
+    g_best, g_where = best_at.get(1, min(best_at.values()))
     others = ", ".join(f"batch {n}: {best_at[n][0]:.2f}x" for n in sorted(best_at) if n != 1)
     unmet = [n for n in sorted(best_at) if best_at[n][0] > 4]
     L.append("| target | measured | |")

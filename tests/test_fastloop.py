@@ -196,9 +196,9 @@ def test_gradients_equal_diffrax_rollout_gradients():
 
     v0 = jnp.concatenate([getattr(g, k) for k in keys])
 
-    def fast(v, adjoint="checkpoint"):
+    def fast(v):
         gb = jax.tree.map(lambda x: x[None], unflat(v))
-        r = fl.batched_rollout(plant, ctrl, gb, SHORT, solver=FIXED, adjoint=adjoint)
+        r = fl.batched_rollout(plant, ctrl, gb, SHORT, solver=FIXED)
         return jnp.sum(r.iae) + 1e-3 * jnp.sum(r.isv)
 
     def slow(v):
