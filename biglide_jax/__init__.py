@@ -5,37 +5,37 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 from ._errors import BiglideError, ConfigError, GainError, ParameterError, WorkspaceError
-from ._params import PARAM_INFO, PARAM_NAMES, Params, load_params, paper_params, params_from_mapping, validate
-from ._kinematics import (
+from .model._params import PARAM_INFO, PARAM_NAMES, Params, load_params, paper_params, params_from_mapping, validate
+from .model._kinematics import (
     check_pose, dgm, igm, jacobian, jacobian_inv, joint_force, joint_velocity,
     operational_force, operational_velocity, pose_flags, singularity_distances, strut_c,
 )
-from ._dynamics import (
+from .model._dynamics import (
     forward_dynamics, inverse_dynamics, joint_inertia, mass_matrix, nonlinear_forces,
     operational_inertia,
 )
-from ._plants import AbstractPlant, ElasticPlant, Measurement, RigidPlant, SensedPlant
-from ._modes import (
+from .plants import AbstractPlant, ElasticPlant, Measurement, RigidPlant, SensedPlant
+from .plants._modes import (
     Modes, calibrate, calibrate_damping, calibrate_stiffness, elastic_mode_frequencies,
     lower_mode_damping_ratio, mode_map, modes,
 )
-from ._trajectories import (
+from .trajectories._trajectories import (
     PAPER_TRAJECTORIES, AbstractTrajectory, Hold, Path, Quintic, RefSample, check_reference,
     paper_trajectory,
 )
-from ._controllers import (
+from .controllers import (
     CONTROLLERS, CTC, DEFAULT_OMEGA, SIGN_MODES, SMC, AbstractController, CTCGains, Gains,
     PIDGains, PIDJoint, PIDOp, SMCBackstepping, SMCBSGains, SMCGains, check_omega,
     controller_class, make_controller, payload_demand, switching,
 )
-from ._closedloop import (
+from .sim._closedloop import (
     FAILURE_REASONS, FAILURE_TEXT, Rollout, SolverConfig, equilibrium_state, failure_reason,
     initial_state, linearised_eigenvalues, rollout,
 )
-from ._batch import criteria_rows, run_batch, run_stacked, stack, vmapped_rollout
-from ._simulate import PLANTS, SimResult, make_gains, make_plant, make_trajectory, simulate
-from ._eval import GainTable, evaluate, parse_gain_table, read_table as read_gain_table
-from ._sweep import DEFAULT_CONFIG as SWEEP_DEFAULTS, load_config as load_sweep_config, run_sweep
-from ._reproduce import reproduce
-from ._tuning import TuneConfig, run_tune, tuned_gains_from_dir
-from ._fastloop import ADJOINTS, BatchRunner, batched_rollout, cpu_xla_flags
+from .sim._batch import criteria_rows, run_batch, run_stacked, stack, vmapped_rollout
+from .studies._simulate import PLANTS, SimResult, make_gains, make_plant, make_trajectory, simulate
+from .studies._eval import GainTable, evaluate, parse_gain_table, read_table as read_gain_table
+from .studies._sweep import DEFAULT_CONFIG as SWEEP_DEFAULTS, load_config as load_sweep_config, run_sweep
+from .studies._reproduce import reproduce
+from .tuning._tune import TuneConfig, run_tune, tuned_gains_from_dir
+from .sim._fastloop import ADJOINTS, BatchRunner, batched_rollout, cpu_xla_flags

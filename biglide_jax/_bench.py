@@ -160,7 +160,7 @@ def w_select_dt(cfg):
     import numpy as np
 
     import biglide_jax as bj
-    from biglide_jax._fastloop import batched_rollout
+    from biglide_jax.sim._fastloop import batched_rollout
 
     _, _, plant, ctrl, traj, gains = problem(cfg["b_t"])
     out = {}
@@ -186,7 +186,7 @@ def w_throughput(cfg):
     import numpy as np
 
     import biglide_jax as bj
-    from biglide_jax._fastloop import BatchRunner
+    from biglide_jax.sim._fastloop import BatchRunner
 
     _, _, plant, ctrl, traj, gains = problem(cfg["b_t"])
     dtype = jnp.float32 if cfg.get("dtype") == "float32" else None
@@ -235,7 +235,7 @@ def w_grad(cfg):
     import numpy as np
 
     import biglide_jax as bj
-    from biglide_jax._fastloop import batched_rollout
+    from biglide_jax.sim._fastloop import batched_rollout
 
     _, _, plant, ctrl, traj, gains = problem(cfg["b_t"])
     keys = gains.KEYS
@@ -319,7 +319,7 @@ t0 = time.perf_counter()
 import json, sys
 import biglide_jax
 from biglide_jax._bench import gain_batch, problem, _solver
-from biglide_jax._fastloop import BatchRunner
+from biglide_jax.sim._fastloop import BatchRunner
 t_import = time.perf_counter() - t0
 cfg = json.loads(sys.argv[1])
 _, _, plant, ctrl, traj, gains = problem(cfg["b_t"])
@@ -360,7 +360,7 @@ def w_memory(cfg):
     import jax
     import numpy as np
 
-    from biglide_jax._fastloop import BatchRunner
+    from biglide_jax.sim._fastloop import BatchRunner
 
     _, _, plant, ctrl, traj, gains = problem(cfg["b_t"])
     n = cfg["batch"]
@@ -551,7 +551,7 @@ def machine() -> dict:
 def run_all(*, quick: bool = False, reps: int = 3, scipy_runs: int = 3, c_reps: int = 300,
             log=print) -> dict:
     import biglide_jax as bj
-    from ._fastloop import cpu_xla_flags
+    from .sim._fastloop import cpu_xla_flags
 
     t_start = time.perf_counter()
     res = dict(machine=machine(), load_start=_load(), quick=quick)

@@ -17,8 +17,8 @@ import numpy as np
 import pandas as pd
 
 import biglide_jax as bj
-from biglide_jax._plotting import COLORS, plt
-from biglide_jax._sweep import run_sweep
+from biglide_jax.io._plotting import COLORS, plt
+from biglide_jax.studies._sweep import run_sweep
 
 
 def main(argv=None):

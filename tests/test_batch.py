@@ -12,8 +12,8 @@ import pandas as pd
 import pytest
 
 import biglide_jax as bj
-from biglide_jax._eval import evaluate, parse_gain_table, read_table
-from biglide_jax._sweep import load_config, run_sweep, sample_parameters
+from biglide_jax.studies._eval import evaluate, parse_gain_table, read_table
+from biglide_jax.studies._sweep import load_config, run_sweep, sample_parameters
 
 P = bj.paper_params()
 
@@ -170,7 +170,7 @@ SHARD_SCRIPT = textwrap.dedent("""
     import numpy as np, pandas as pd
     import jax
     import biglide_jax as bj
-    from biglide_jax._eval import evaluate, parse_gain_table
+    from biglide_jax.studies._eval import evaluate, parse_gain_table
     # The elastic plant at damping ratio 0.6: stable, lightly damped runs, where rounding
     # differences between programs would show (they did, at 1e-4, with an SPMD jit).
     p = bj.paper_params()

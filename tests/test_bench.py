@@ -20,8 +20,8 @@ import pytest
 
 import biglide_jax as bj
 from biglide_jax import _bench
-from biglide_jax._closedloop import _Loop
-from biglide_jax._fastloop import batched_rollout
+from biglide_jax.sim._closedloop import ClosedLoop
+from biglide_jax.sim._fastloop import batched_rollout
 
 B_T = bj.calibrate_damping(bj.paper_params(), _bench.ZETA)
 
@@ -37,7 +37,7 @@ def setup():
 def test_numpy_field_equals_library_field(setup):
     s = setup
     rhs = s["nf"].make_rhs(s["pl"], s["md"], s["g"], _bench.T1)
-    loop = _Loop(s["plant"], s["ctrl"], s["gains"], s["traj"])
+    loop = ClosedLoop(s["plant"], s["ctrl"], s["gains"], s["traj"])
     rng = np.random.default_rng(1)
     x0 = np.asarray(s["plant"].rest_state(jnp.array([-0.02, 0.03])))
     for t in (0.0, 0.37, 1.5):

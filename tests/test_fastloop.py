@@ -1,6 +1,6 @@
 """The throughput path (``bj.batched_rollout``) against the modular closed loop.
 
-* The fused vector field equals ``_Loop.vector_field`` (plant + measurement + controller
+* The fused vector field equals ``ClosedLoop.vector_field`` (plant + measurement + controller
   + reference + cost, written module by module) to rounding, for every plant, friction
   law, measurement, controller, sign mode and reference kind, at random states.
 * ``batched_rollout`` equals ``jax.vmap(rollout)`` with the same fixed-step solver:
@@ -22,8 +22,8 @@ import numpy as np
 import pytest
 
 import biglide_jax as bj
-from biglide_jax import _fastloop as fl
-from biglide_jax._closedloop import _Loop
+import biglide_jax.sim._fastloop as fl
+from biglide_jax.sim._closedloop import ClosedLoop
 
 PARAMS = bj.paper_params()
 P06 = PARAMS.replace(zeta_t=0.6, b_t=bj.calibrate_damping(PARAMS, 0.6))
@@ -71,7 +71,7 @@ def test_fused_field_equals_modular_field(case, traj):
     nx, nc = plant.state_size, ctrl.n_state
     for t in (0.0, 0.1234, 0.35):
         def modular(z):
-            dx, dc, dcost = _Loop(plant, ctrl, g, tr).vector_field(
+            dx, dc, dcost = ClosedLoop(plant, ctrl, g, tr).vector_field(
                 t, (z[:nx], z[nx:nx + nc], z[nx + nc:]), None)
             return jnp.concatenate([dx, dc, dcost])
 

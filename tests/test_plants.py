@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 import biglide_jax as bj
-from biglide_jax._plants import exact_friction, smooth_friction
-from biglide_jax._plants._friction import V_STICK
+from biglide_jax.plants import exact_friction, smooth_friction
+from biglide_jax.plants._friction import V_STICK
 
 PARAMS = bj.paper_params()
 POSES = [(0.0, 0.04), (-0.04, 0.025), (0.03, 0.06), (0.01, 0.012), (0.05, 0.035)]

@@ -28,9 +28,9 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 import biglide_jax as bj
-from biglide_jax import _tuning as tu
-from biglide_jax._tuning_objective import Objective, Scenario, aggregate, parse_scenarios
-from biglide_jax._tuning_param import FAMILIES, Parameterisation
+import biglide_jax.tuning._tune as tu
+from biglide_jax.tuning._objective import Objective, Scenario, aggregate, parse_scenarios
+from biglide_jax.tuning._param import FAMILIES, Parameterisation
 
 PARAMS = bj.paper_params()
 R = 0.5 * float(PARAMS.omega_r)
@@ -282,7 +282,7 @@ def test_tuned_gains_from_dir(tmp_path):
 def test_reproduce_adds_tuned_controllers(tmp_path):
     """``biglide reproduce --tuned``: the tuned rows are the same rollouts as ``biglide eval``
     of those gains, and the report compares them with the baseline."""
-    from biglide_jax import _reproduce as rp
+    import biglide_jax.studies._reproduce as rp
 
     d = tmp_path / "tune" / "smc-bs-rigid"
     d.mkdir(parents=True)

@@ -18,7 +18,7 @@ import argparse
 import json
 import sys
 
-from biglide_jax import _tuning as tu
+import biglide_jax.tuning._tune as tu
 
 
 def main(argv=None):

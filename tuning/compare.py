@@ -29,7 +29,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import baselines  # noqa: E402
 
 import biglide_jax as bj  # noqa: E402
-from biglide_jax import _tuning as tu  # noqa: E402
+import biglide_jax.tuning._tune as tu  # noqa: E402
 
 
 def main(argv=None):
@@ -79,7 +79,7 @@ def main(argv=None):
             for t in r["trace"]:
                 w.writerow([r["method"], r.get("seed", ""), t["rollouts"], repr(t["objective"]), repr(t["best"])])
 
-    from biglide_jax._plotting import plt
+    from biglide_jax.io._plotting import plt
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
     colors = {"gradient": "C0", "cma-es": "C1", "random": "C2"}

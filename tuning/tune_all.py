@@ -6,7 +6,7 @@ the elastic and the rigid plant) into ``results/tune/<config name>/``.
     python tuning/tune_all.py configs/smc-bs-rigid.json --steps 100
     biglide reproduce --tuned results/tune          # (once wired) adds them to the paper's comparison
 
-A config is a JSON object of ``biglide_jax._tuning.TuneConfig`` fields (``controller``,
+A config is a JSON object of ``biglide_jax.tuning._tune.TuneConfig`` fields (``controller``,
 ``plant``, ``steps``, ``objective``, ``strict``, ...); anything not given takes the
 ``biglide tune`` default. An interrupted run resumes from its checkpoint when started
 again. The last stdout line is a JSON list of one summary per config.
@@ -21,7 +21,7 @@ import pathlib
 import sys
 import time
 
-from biglide_jax import _tuning as tu
+import biglide_jax.tuning._tune as tu
 
 HERE = pathlib.Path(__file__).resolve().parent
 

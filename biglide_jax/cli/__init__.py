@@ -12,7 +12,7 @@ import math
 import pathlib
 import sys
 
-from ._json import jsonable as _clean
+from ..io._json import jsonable as _clean
 
 EPILOG_POSE = "Negative numbers need '=': --pose=-0.02,0.04 (argparse reads '-0.02' as an option otherwise)."
 
@@ -88,7 +88,7 @@ def cmd_modes(args):
             print(f"over x in [-0.04, 0.04] at dm = 0 the lower mode varies by at most "
                   f"{np.max(spread.max(axis=1) - spread.min(axis=1)):.3g} rad/s at fixed y")
         if args.map_plot:
-            from ._plotting import plt
+            from ..io._plotting import plt
 
             fig, ax = plt.subplots(figsize=(7, 4.5))
             for k, d in enumerate(dms):
@@ -121,7 +121,7 @@ def _gains_arg(text):
     if text is None:
         return None
     path = pathlib.Path(text)
-    from ._errors import GainError
+    from .._errors import GainError
 
     if not text.lstrip().startswith("{") and path.suffix == ".json":
         if not path.is_file():
@@ -156,7 +156,7 @@ def cmd_simulate(args):
     crit = res.criteria()
     name = args.trajectory or f"({traj.P0[0]:g},{traj.P0[1]:g})->({traj.P1[0]:g},{traj.P1[1]:g})"
     if args.plot:
-        from ._plotting import simulation_figure
+        from ..io._plotting import simulation_figure
 
         simulation_figure(res, f"{args.controller}, {args.plant} plant, {name}, dm = {args.dm:g} kg",
                           args.plot)
@@ -203,7 +203,7 @@ def _save_series(res, path):
 
 # --------------------------------------------------------------------------- reproduce
 def cmd_reproduce(args):
-    from ._reproduce import reproduce
+    from ..studies._reproduce import reproduce
 
     p = _load_params(args)
     summary = reproduce(args.out, p, progress=not args.no_progress, capacity_iters=args.capacity_iters,
@@ -228,7 +228,7 @@ def _write_table(rows, path):
     elif path.suffix.lower() == ".csv":
         frame.to_csv(path, index=False)
     else:
-        from ._errors import ConfigError
+        from .._errors import ConfigError
 
         raise ConfigError(f"--out {str(path)!r}: unknown format {path.suffix!r}; allowed: .csv, .parquet")
 
@@ -236,8 +236,8 @@ def _write_table(rows, path):
 def cmd_eval(args):
     from tqdm.auto import tqdm
 
-    from ._eval import evaluate, parse_gain_table, read_table
-    from ._errors import ConfigError
+    from ..studies._eval import evaluate, parse_gain_table, read_table
+    from .._errors import ConfigError
 
     p = _load_params(args)
     if pathlib.Path(args.out).suffix.lower() not in (".csv", ".parquet"):
@@ -247,11 +247,11 @@ def cmd_eval(args):
     for msg in table.problems.values():
         print(f"skipped: {msg}", file=sys.stderr)
     trajs = [t.strip().upper() for t in args.trajectories.split(",") if t.strip()]
-    from ._trajectories import paper_trajectory
+    from ..trajectories._trajectories import paper_trajectory
 
     for t in trajs:
         paper_trajectory(t)
-    from ._simulate import check_payload
+    from ..studies._simulate import check_payload
 
     dms = [check_payload(v) for v in args.dm.split(",")]
     n = int(table.valid.sum()) * len(trajs) * len(dms)
@@ -269,10 +269,10 @@ def cmd_eval(args):
 
 # --------------------------------------------------------------------------- sweep
 def cmd_sweep(args):
-    from ._sweep import run_sweep
+    from ..studies._sweep import run_sweep
 
     p = _load_params(args)
-    from ._sweep import load_config
+    from ..studies._sweep import load_config
 
     cfg = load_config(args.config, {"chunk": args.chunk} if args.chunk else None)
     gains = _gains_arg(args.gains) if args.gains else None
@@ -294,11 +294,11 @@ def cmd_sweep(args):
 
 # --------------------------------------------------------------------------- parser
 def build_parser():
-    from ._closedloop import SOLVERS, STARTS
-    from ._controllers import CONTROLLERS, DEFAULT_OMEGA, SIGN_MODES
-    from ._plants._elastic import FRICTIONS, MEASUREMENTS
-    from ._simulate import PLANTS
-    from ._trajectories import PAPER_TRAJECTORIES
+    from ..sim._closedloop import SOLVERS, STARTS
+    from ..controllers import CONTROLLERS, DEFAULT_OMEGA, SIGN_MODES
+    from ..plants._elastic import FRICTIONS, MEASUREMENTS
+    from ..studies._simulate import PLANTS
+    from ..trajectories._trajectories import PAPER_TRAJECTORIES
 
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--params", metavar="FILE",
@@ -430,8 +430,8 @@ def build_parser():
     sp.add_argument("--json", action="store_true", help="last stdout line: a JSON summary")
     sp.set_defaults(func=cmd_reproduce)
 
-    from ._bench import add_parser as add_bench
-    from ._tuning import add_parser as add_tune
+    from .._bench import add_parser as add_bench
+    from ..tuning._tune import add_parser as add_tune
 
     add_tune(sub, parents=[common])
     add_bench(sub)

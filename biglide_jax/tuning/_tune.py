@@ -39,20 +39,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._json import jsonable as _clean
-from ._closedloop import SolverConfig
-from ._controllers import CONTROLLERS, DEFAULT_OMEGA, controller_class, make_controller
-from ._controllers._smc import DEFAULT_EPS
-from ._errors import ConfigError
-from ._params import paper_params
-from ._simulate import PLANTS
-from ._trajectories import paper_trajectory
-from ._tuning_objective import (
+from ..io._json import jsonable as _clean
+from ..sim._closedloop import SolverConfig
+from ..controllers import CONTROLLERS, DEFAULT_OMEGA, controller_class, make_controller
+from ..controllers._smc import DEFAULT_EPS
+from .._errors import ConfigError
+from ..model._params import paper_params
+from ..studies._simulate import PLANTS
+from ..trajectories._trajectories import paper_trajectory
+from ._objective import (
     AGGREGATIONS, DEFAULT_CVAR_ALPHA, DEFAULT_FAIL_PENALTY, DEFAULT_IAE_WEIGHT,
     DEFAULT_SURVIVAL_WEIGHT, DEFAULT_TEMPERATURE, NORMALISATIONS, Objective, Scenario,
     aggregate, parse_scenarios,
 )
-from ._tuning_param import DEFAULT_EPS_FLOOR, DEFAULT_SWITCHING_MAX, FAMILIES, Parameterisation
+from ._param import DEFAULT_EPS_FLOOR, DEFAULT_SWITCHING_MAX, FAMILIES, Parameterisation
 
 DEFAULT_STEPS = 200
 DEFAULT_LR = 0.3
@@ -434,7 +434,7 @@ def payload_capacity_gains(params, kind, name, gains_per_traj: dict, *, dm_max, 
                            measurement="link", sign="tanh", solver=SolverConfig(), counter=None):
     """Per trajectory, the largest dm in [0, dm_max] tracked stably (-1: unstable at 0):
     the batched trisection of ``biglide reproduce`` with one gain set per trajectory name."""
-    from ._reproduce import payload_capacity
+    from ..studies._reproduce import payload_capacity
 
     return payload_capacity(params, kind, name, dm_max=dm_max, iters=iters, measurement=measurement,
                             gains=gains_per_traj, sign=sign, solver=solver, counter=counter)
@@ -477,7 +477,7 @@ def write_gain_table(path, rows: dict):
 
 def _eval_rows(problem: Problem, table_path, names, *, sign="tanh", solver=SolverConfig()):
     """Criteria rows per gain set and scenario through ``biglide eval`` (``_eval.evaluate``)."""
-    from ._eval import evaluate, parse_gain_table, read_table
+    from ..studies._eval import evaluate, parse_gain_table, read_table
 
     cfg = problem.config
     table = parse_gain_table(read_table(table_path), cfg.controller, source=str(table_path))
@@ -554,7 +554,7 @@ def evaluate_result(problem: Problem, gains, out_dir, *, counter, log=None) -> d
 # =========================================================================== black-box baselines
 def compare_blackbox(problem: Problem, history, budget: int, *, seed: int = 0, log=None) -> dict:
     """CMA-ES and random search on the same objective, constraint and rollout budget."""
-    from . import _tuning_baselines as bb
+    from . import _baselines as bb
 
     n = problem.objective.n
     out = dict(budget=int(budget), seed=seed)
@@ -584,7 +584,7 @@ def compare_blackbox(problem: Problem, history, budget: int, *, seed: int = 0, l
 
 
 def comparison_figure(comp: dict, baseline_objective, path, title):
-    from ._plotting import plt
+    from ..io._plotting import plt
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for m, c in (("gradient", "C0"), ("cma-es", "C1"), ("random", "C2")):
@@ -639,7 +639,7 @@ def read_history(path) -> list[dict]:
 
 
 def convergence_figure(history, baseline_objective, path, title):
-    from ._plotting import plt
+    from ..io._plotting import plt
 
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
     if history:
@@ -1044,8 +1044,8 @@ def tuned_gains_from_dir(path, plant: str | None = None, *, as_dict: bool = Fals
 # =========================================================================== CLI
 def add_parser(subparsers, parents=()):
     """Add ``biglide tune`` to an argparse ``subparsers`` (``parents``: e.g. ``--params``)."""
-    from .cli import _number as _num  # the CLI's finite-number argument type
-    from ._plants._elastic import FRICTIONS, MEASUREMENTS
+    from ..cli import _number as _num  # the CLI's finite-number argument type
+    from ..plants._elastic import FRICTIONS, MEASUREMENTS
 
     sp = subparsers.add_parser(
         "tune", parents=list(parents), help="tune a controller's gains by gradients through the closed loop",

@@ -12,7 +12,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from .._dynamics import inverse_dynamics
+from ..model._dynamics import inverse_dynamics
 from ._base import AbstractController, Gains
 
 

@@ -16,10 +16,10 @@ from __future__ import annotations
 import equinox as eqx
 import jax.numpy as jnp
 
-from .._dynamics import forward_dynamics, nonlinear_forces
+from ..model._dynamics import forward_dynamics, nonlinear_forces
 from .._errors import ConfigError
-from .._params import as_jnp
-from .._kinematics import dgm, igm, joint_velocity, operational_velocity
+from ..model._params import as_jnp
+from ..model._kinematics import dgm, igm, joint_velocity, operational_velocity
 from ._base import AbstractPlant, Measurement
 from ._friction import exact_friction, smooth_friction
 
@@ -98,7 +98,7 @@ class ElasticPlant(AbstractPlant):
 
     def energy(self, state):
         """Kinetic + spring + gravity energy (J); conserved when undamped and unforced."""
-        from .._dynamics import operational_inertia
+        from ..model._dynamics import operational_inertia
 
         p = self.params
         qa, P, dqa, dP = state[0:2], state[2:4], state[4:6], state[6:8]

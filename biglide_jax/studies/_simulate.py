@@ -11,14 +11,14 @@ from typing import Mapping
 
 import numpy as np
 
-from ._batch import run_batch
-from ._closedloop import FAILURE_TEXT, STARTS, SolverConfig, failure_reason
-from ._controllers import DEFAULT_OMEGA, check_omega, make_controller
-from ._errors import ConfigError, GainError, ParameterError
-from ._kinematics import check_pose
-from ._params import Params, paper_params
-from ._plants import ElasticPlant, RigidPlant
-from ._trajectories import AbstractTrajectory, Quintic, check_reference, paper_trajectory
+from ..sim._batch import run_batch
+from ..sim._closedloop import FAILURE_TEXT, STARTS, SolverConfig, failure_reason
+from ..controllers import DEFAULT_OMEGA, check_omega, make_controller
+from .._errors import ConfigError, GainError, ParameterError
+from ..model._kinematics import check_pose
+from ..model._params import Params, paper_params
+from ..plants import ElasticPlant, RigidPlant
+from ..trajectories._trajectories import AbstractTrajectory, Quintic, check_reference, paper_trajectory
 
 PLANTS = ("elastic", "rigid")
 

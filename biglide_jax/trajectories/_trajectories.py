@@ -16,8 +16,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._errors import ConfigError, WorkspaceError
-from ._kinematics import check_pose, pose_flags
+from .._errors import ConfigError, WorkspaceError
+from ..model._kinematics import check_pose, pose_flags
 
 
 class RefSample(eqx.Module):

@@ -25,7 +25,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from .._dynamics import inverse_dynamics
+from ..model._dynamics import inverse_dynamics
 from .._errors import GainError
 from ._base import AbstractController, Gains, switching
 
@@ -35,7 +35,7 @@ DEFAULT_EPS = 0.05  # m/s
 
 def payload_demand(model, P, dm):
     """The acceleration (m/s^2, per axis) the nominal model lacks to hold payload dm at P."""
-    from .._dynamics import operational_inertia
+    from ..model._dynamics import operational_inertia
 
     Ms = operational_inertia(model, jnp.asarray(P, dtype=float))
     return jnp.abs(jnp.linalg.solve(Ms, jnp.array([0.0, dm * model.g])))

@@ -61,13 +61,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._batch import criteria_rows, run_batch, stack
-from ._closedloop import SolverConfig, failure_reason, rollout
-from ._controllers import DEFAULT_OMEGA, make_controller
-from ._errors import ConfigError
-from ._kinematics import FLAG_HIGH, FLAG_LOW, FLAG_STROKE
-from ._simulate import make_plant
-from ._trajectories import PAPER_TRAJECTORIES, paper_trajectory
+from ..sim._batch import criteria_rows, run_batch, stack
+from ..sim._closedloop import SolverConfig, failure_reason, rollout
+from ..controllers import DEFAULT_OMEGA, make_controller
+from .._errors import ConfigError
+from ..model._kinematics import FLAG_HIGH, FLAG_LOW, FLAG_STROKE
+from ..studies._simulate import make_plant
+from ..trajectories._trajectories import PAPER_TRAJECTORIES, paper_trajectory
 
 DEFAULT_IAE_WEIGHT = 0.5
 DEFAULT_FAIL_PENALTY = 100.0
@@ -176,7 +176,7 @@ class Objective:
     """The objective of one controller on one plant over a scenario set.
 
     Build it once (it compiles on first use); ``value``/``value_and_grad`` take the raw
-    parameters of a :class:`~biglide_jax._tuning_param.Parameterisation` and the fixed
+    parameters of a :class:`~biglide_jax.tuning._param.Parameterisation` and the fixed
     tanh width ``eps``.
     """
 

@@ -17,8 +17,8 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from .._dynamics import joint_inertia, operational_inertia
-from .._kinematics import igm, joint_force, joint_velocity
+from ..model._dynamics import joint_inertia, operational_inertia
+from ..model._kinematics import igm, joint_force, joint_velocity
 from ._base import AbstractController, Gains
 
 

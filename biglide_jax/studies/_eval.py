@@ -14,13 +14,13 @@ import time
 
 import numpy as np
 
-from ._batch import run_stacked
-from ._closedloop import SolverConfig, failure_reason
-from ._controllers import controller_class, make_controller
-from ._errors import GainError
-from ._params import Params, paper_params
+from ..sim._batch import run_stacked
+from ..sim._closedloop import SolverConfig, failure_reason
+from ..controllers import controller_class, make_controller
+from .._errors import GainError
+from ..model._params import Params, paper_params
 from ._simulate import make_plant
-from ._trajectories import paper_trajectory
+from ..trajectories._trajectories import paper_trajectory
 
 AXES = ("x", "y")
 

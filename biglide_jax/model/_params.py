@@ -16,7 +16,7 @@ from typing import Any, Mapping
 import equinox as eqx
 import jax.numpy as jnp
 
-from ._errors import ParameterError
+from .._errors import ParameterError
 
 try:  # Python >= 3.11
     import tomllib

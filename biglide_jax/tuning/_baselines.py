@@ -92,7 +92,7 @@ def gradient(problem, budget: int, progress: bool = False) -> dict:
     """The gradient tuner (``biglide tune``'s optimiser) with ``budget // n`` steps."""
     import dataclasses
 
-    from . import _tuning as tu
+    from . import _tune as tu
 
     n = problem.objective.n
     steps = max(budget // n, 1)

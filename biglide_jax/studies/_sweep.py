@@ -24,9 +24,9 @@ import time
 
 import numpy as np
 
-from ._errors import ConfigError
-from ._json import jsonable as _jsonable
-from ._params import PARAM_NAMES, Params, paper_params
+from .._errors import ConfigError
+from ..io._json import jsonable as _jsonable
+from ..model._params import PARAM_NAMES, Params, paper_params
 
 DEFAULT_CONFIG = {
     "masses": 0.10,
@@ -101,7 +101,7 @@ def load_config(path=None, overrides: dict | None = None) -> dict:
             raise ConfigError(f"sweep config: {k} = {cfg[k]!r} must be a number >= 0")
     if not isinstance(cfg["chunk"], int) or cfg["chunk"] < 1:
         raise ConfigError(f"sweep config: chunk = {cfg['chunk']!r} must be a positive integer")
-    from ._trajectories import PAPER_TRAJECTORIES
+    from ..trajectories._trajectories import PAPER_TRAJECTORIES
 
     bad = [t for t in cfg["trajectories"] if t not in PAPER_TRAJECTORIES]
     if bad or not cfg["trajectories"]:
@@ -166,12 +166,12 @@ def run_sweep(controller: str, out_dir, *, samples: int, seed: int = 0, gains: d
     import pandas as pd
     from tqdm.auto import tqdm
 
-    from ._batch import run_stacked
-    from ._closedloop import failure_reason
-    from ._controllers import make_controller
-    from ._plants import SensedPlant
+    from ..sim._batch import run_stacked
+    from ..sim._closedloop import failure_reason
+    from ..controllers import make_controller
+    from ..plants import SensedPlant
     from ._simulate import make_gains, make_plant
-    from ._trajectories import paper_trajectory
+    from ..trajectories._trajectories import paper_trajectory
 
     if not isinstance(samples, int) or samples < 1:
         raise ConfigError(f"--samples {samples!r} must be a positive integer")
@@ -266,7 +266,7 @@ def summarize(results, cfg) -> dict:
 
 def figures(results, out):
     """Criteria distributions per trajectory, and a failure map over payload x stiffness."""
-    from ._plotting import plt
+    from ..io._plotting import plt
 
     trajs = sorted(results["trajectory"].unique())
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))

@@ -52,9 +52,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._controllers import CTCGains, PIDGains, SMCBSGains, SMCGains
-from ._controllers._smc import DEFAULT_EPS
-from ._errors import ConfigError
+from ..controllers import CTCGains, PIDGains, SMCBSGains, SMCGains
+from ..controllers._smc import DEFAULT_EPS
+from .._errors import ConfigError
 
 DEFAULT_SWITCHING_MAX = 200.0  # m/s^2: upper bound of gamma / eta (8.5 x the 23.4 payload demand)
 DEFAULT_EPS_FLOOR = 0.01  # m/s: the smallest tunable tanh width

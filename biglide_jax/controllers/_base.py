@@ -11,9 +11,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._errors import ConfigError, GainError
-from .._params import Params, as_jnp
-from .._plants import Measurement
-from .._trajectories import RefSample
+from ..model._params import Params, as_jnp
+from ..plants import Measurement
+from ..trajectories._trajectories import RefSample
 
 SIGN_MODES = ("exact", "tanh", "sat")
 

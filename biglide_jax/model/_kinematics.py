@@ -23,7 +23,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from ._errors import WorkspaceError
+from .._errors import WorkspaceError
 
 # Distance (m) from a singularity under which the formulas are clipped; far below any
 # failure margin, so clipping only ever affects states already flagged as failed.

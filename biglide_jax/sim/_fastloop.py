@@ -49,15 +49,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._closedloop import (
-    FLAG_SOLVER, Rollout, SolverConfig, _Loop, initial_state,
+    FLAG_SOLVER, Rollout, SolverConfig, ClosedLoop, initial_state,
 )
-from ._controllers import CTC, SMC, PIDJoint, PIDOp, SMCBackstepping
-from ._errors import ConfigError
-from ._kinematics import FLAG_HIGH, FLAG_LOW, FLAG_STROKE, _TINY
-from ._plants import ElasticPlant, RigidPlant
-from ._plants._base import FLAG_NONFINITE
-from ._plants._friction import TAU_STICK, V_STICK
-from ._trajectories import Hold, Quintic
+from ..controllers import CTC, SMC, PIDJoint, PIDOp, SMCBackstepping
+from .._errors import ConfigError
+from ..model._kinematics import FLAG_HIGH, FLAG_LOW, FLAG_STROKE, _TINY
+from ..plants import ElasticPlant, RigidPlant
+from ..plants._base import FLAG_NONFINITE
+from ..plants._friction import TAU_STICK, V_STICK
+from ..trajectories._trajectories import Hold, Quintic
 
 # --------------------------------------------------------------------------------------
 # Constants of one use of the rigid model (nominal, payload, or linkage), per rollout
@@ -788,7 +788,7 @@ def _integrate(plant, controller, gains, trajectory, x0, c0, flag0, axes, solver
         coef = (cast(plant), cast(gains), cast(trajectory))
 
         def member(t, z, pl, g, tr):
-            dx, dc, dcost = _Loop(pl, controller, g, tr).vector_field(
+            dx, dc, dcost = ClosedLoop(pl, controller, g, tr).vector_field(
                 t, (z[:n_x], z[n_x:n_x + n_c], z[n_x + n_c:]), None)
             return jnp.concatenate([dx, dc, dcost]).astype(z.dtype)
 

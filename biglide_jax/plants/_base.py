@@ -8,8 +8,8 @@ from typing import ClassVar
 import equinox as eqx
 import jax.numpy as jnp
 
-from .._kinematics import pose_flags
-from .._params import Params
+from ..model._kinematics import pose_flags
+from ..model._params import Params
 
 
 class Measurement(eqx.Module):

@@ -32,12 +32,12 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from ._controllers import AbstractController
-from ._errors import ConfigError
-from ._kinematics import FLAG_HIGH, FLAG_LOW, FLAG_STROKE
-from ._plants import AbstractPlant
-from ._plants._base import FLAG_NONFINITE
-from ._trajectories import AbstractTrajectory, Hold, RefSample
+from ..controllers import AbstractController
+from .._errors import ConfigError
+from ..model._kinematics import FLAG_HIGH, FLAG_LOW, FLAG_STROKE
+from ..plants import AbstractPlant
+from ..plants._base import FLAG_NONFINITE
+from ..trajectories._trajectories import AbstractTrajectory, Hold, RefSample
 
 FLAG_SOLVER = 16
 FLAG_NO_EQUILIBRIUM = 32
@@ -163,7 +163,7 @@ class Rollout(eqx.Module):
         return self.failure == 0
 
 
-class _Loop(eqx.Module):
+class ClosedLoop(eqx.Module):
     plant: AbstractPlant
     controller: AbstractController
     gains: eqx.Module
@@ -259,7 +259,7 @@ def rollout(plant: AbstractPlant, controller: AbstractController, gains, traject
     ``n_save`` > 0 also records ``n_save`` evenly spaced samples of the true pose, the
     reference and the forces (continuous mode; in sampled mode the sample instants).
     """
-    loop = _Loop(plant, controller, gains, trajectory)
+    loop = ClosedLoop(plant, controller, gains, trajectory)
     x0, c0, flag0 = initial_state(plant, controller, gains, trajectory.start, start)
     T = trajectory.horizon
     if sample_rate is None:
@@ -329,7 +329,7 @@ def linearised_eigenvalues(plant, controller, gains, P0):
     Returns ``(eigenvalues, equilibrium failure flag)``.
     """
     x, c, flag = equilibrium_state(plant, controller, gains, P0)
-    loop = _Loop(plant.for_root_solve(), controller.for_root_solve(), gains, Hold(P0))
+    loop = ClosedLoop(plant.for_root_solve(), controller.for_root_solve(), gains, Hold(P0))
     n = x.shape[0]
 
     def field(z):

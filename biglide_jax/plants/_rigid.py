@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from .._dynamics import forward_dynamics, nonlinear_forces
-from .._params import as_jnp
-from .._kinematics import igm, joint_velocity
+from ..model._dynamics import forward_dynamics, nonlinear_forces
+from ..model._params import as_jnp
+from ..model._kinematics import igm, joint_velocity
 from ._base import AbstractPlant, Measurement
 
 

@@ -22,10 +22,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._errors import ParameterError
-from ._kinematics import check_pose
-from ._params import Params, validate
-from ._plants import ElasticPlant
+from .._errors import ParameterError
+from ..model._kinematics import check_pose
+from ..model._params import Params, validate
+from ._elastic import ElasticPlant
 
 
 class Modes(eqx.Module):

@@ -24,14 +24,14 @@ import time
 import numpy as np
 from tqdm.auto import tqdm
 
-from ._batch import criteria_rows, run_batch
-from ._closedloop import SolverConfig, linearised_eigenvalues
-from ._controllers import CONTROLLERS, DEFAULT_OMEGA, DEFAULT_SWITCHING_GAIN, make_controller, payload_demand
-from ._modes import calibrate_damping, modes
-from ._params import Params, paper_params
-from ._plotting import capacity_figure, criteria_bars, response_figure
+from ..sim._batch import criteria_rows, run_batch
+from ..sim._closedloop import SolverConfig, linearised_eigenvalues
+from ..controllers import CONTROLLERS, DEFAULT_OMEGA, DEFAULT_SWITCHING_GAIN, make_controller, payload_demand
+from ..plants._modes import calibrate_damping, modes
+from ..model._params import Params, paper_params
+from ..io._plotting import capacity_figure, criteria_bars, response_figure
 from ._simulate import make_plant
-from ._trajectories import PAPER_TRAJECTORIES, paper_trajectory
+from ..trajectories._trajectories import PAPER_TRAJECTORIES, paper_trajectory
 
 METRIC_COLUMNS = ["controller", "trajectory", "dm", "iae_x", "iae_y", "isv_1", "isv_2", "stable", "failure"]
 N_SAVE = 201
@@ -193,7 +193,7 @@ TUNED_SUFFIX = "-tuned"
 def _load_tuned(tuned_dir) -> dict:
     """``{plant: {controller: (gains, source)}}`` from a tune directory (or a directory of
     them), preferring for each plant the tunes made on it (``tuned_gains_from_dir``)."""
-    from ._tuning import tuned_gains_from_dir
+    from ..tuning._tune import tuned_gains_from_dir
 
     return {kind: tuned_gains_from_dir(tuned_dir, plant=kind, with_source=True)
             for kind in ("elastic", "rigid")}
@@ -330,7 +330,7 @@ def _eigen_table(params):
 
 def _tuned_section(rows_by_plant: dict, cap: dict, tuned: dict) -> list[str]:
     """Report lines: each tuned controller against its pole-placement baseline, per plant."""
-    from ._tuning import targets
+    from ..tuning._tune import targets
 
     lines = [
         "## Tuned controllers (`--tuned`)",
