@@ -19,7 +19,7 @@ from .plants._modes import (
     Modes, calibrate, calibrate_damping, calibrate_stiffness, elastic_mode_frequencies,
     lower_mode_damping_ratio, mode_map, modes,
 )
-from .trajectories._trajectories import (
+from .trajectories import (
     PAPER_TRAJECTORIES, AbstractTrajectory, Hold, Path, Quintic, RefSample, check_reference,
     paper_trajectory,
 )
@@ -28,14 +28,14 @@ from .controllers import (
     PIDGains, PIDJoint, PIDOp, SMCBackstepping, SMCBSGains, SMCGains, check_omega,
     controller_class, make_controller, payload_demand, switching,
 )
-from .sim._closedloop import (
-    FAILURE_REASONS, FAILURE_TEXT, Rollout, SolverConfig, equilibrium_state, failure_reason,
-    initial_state, linearised_eigenvalues, rollout,
+from .sim import (
+    ADJOINTS, FAILURE_REASONS, FAILURE_TEXT, BatchRunner, ClosedLoop, Rollout, SolverConfig,
+    batched_rollout, cpu_xla_flags, criteria_rows, equilibrium_state, failure_reason,
+    initial_state, linearised_eigenvalues, rollout, run_batch, run_stacked, stack,
+    vmapped_rollout,
 )
-from .sim._batch import criteria_rows, run_batch, run_stacked, stack, vmapped_rollout
 from .studies._simulate import PLANTS, SimResult, make_gains, make_plant, make_trajectory, simulate
 from .studies._eval import GainTable, evaluate, parse_gain_table, read_table as read_gain_table
 from .studies._sweep import DEFAULT_CONFIG as SWEEP_DEFAULTS, load_config as load_sweep_config, run_sweep
 from .studies._reproduce import reproduce
 from .tuning._tune import TuneConfig, run_tune, tuned_gains_from_dir
-from .sim._fastloop import ADJOINTS, BatchRunner, batched_rollout, cpu_xla_flags

@@ -9,7 +9,7 @@ What is checked, and why each check can fail:
   them by < 0.1 % (the ``SolverConfig`` docstring promises this).
 * Gradients of the criteria with respect to every gain of every controller, by reverse
   mode (``jax.jacrev``, ``RecursiveCheckpointAdjoint``) and forward mode (``jax.jacfwd``,
-  ``adjoint="forward"``), equal central finite differences; under ``jax.vmap`` over a
+  ``differentiation="forward"``), equal central finite differences; under ``jax.vmap`` over a
   batch of gain sets they equal the unbatched ones, fixed-step and adaptive. (IAE
   integrates |e|: its gradient is exact for the discrete solve, but as a quadrature of
   sign(e) de/dgain it is only first-order accurate where e crosses zero, so comparisons
@@ -47,7 +47,7 @@ ROLLOUT = eqx.filter_jit(bj.rollout)
 SHORT_T1 = bj.Quintic((-0.04, 0.025), (0.04, 0.025), move_time=0.4, horizon=0.5)
 
 FIXED = bj.SolverConfig(solver="tsit5", dt=1e-3, max_steps=1000)
-FIXED_FWD = bj.SolverConfig(solver="tsit5", dt=1e-3, max_steps=1000, adjoint="forward")
+FIXED_FWD = bj.SolverConfig(solver="tsit5", dt=1e-3, max_steps=1000, differentiation="forward")
 ADAPTIVE_TIGHT = bj.SolverConfig(rtol=1e-10, atol=1e-13, max_steps=20000)
 
 
@@ -178,7 +178,7 @@ def _grad_problem(name, cfg_key):
         rev_cfg, fwd_cfg = FIXED, FIXED_FWD
     else:
         rev_cfg = ADAPTIVE_TIGHT
-        fwd_cfg = bj.SolverConfig(rtol=1e-10, atol=1e-13, max_steps=20000, adjoint="forward")
+        fwd_cfg = bj.SolverConfig(rtol=1e-10, atol=1e-13, max_steps=20000, differentiation="forward")
 
     def crit(v, cfg):
         r = bj.rollout(plant, ctrl, _unflat(g, v), traj, solver=cfg)

@@ -11,22 +11,38 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._errors import ConfigError, GainError
+from .._rows import each, pair, rows, stack_rows, unpair
+from ..model._dynamics import inverse_dynamics_rows, linkage
+from ..model._kinematics import strut
 from ..model._params import Params, as_jnp
 from ..plants import Measurement
-from ..trajectories._trajectories import RefSample
+from ..trajectories import RefSample
 
 SIGN_MODES = ("exact", "tanh", "sat")
 
 
-def switching(S, eps, mode: str):
-    """sgn(S) of eq. 29 (``exact``), ``tanh(S/eps)``, or the saturation ``sat(S/eps)``."""
+def switch(S, inv_eps, mode: str):
+    """sgn(S) of eq. 29 (``exact``), ``tanh(S/eps)``, or the saturation ``sat(S/eps)``,
+    given ``1/eps`` (computed once per rollout); elementwise."""
     if mode == "exact":
         return jnp.sign(S)
     if mode == "tanh":
-        return jnp.tanh(S / eps)
+        return jnp.tanh(S * inv_eps)
     if mode == "sat":
-        return jnp.clip(S / eps, -1.0, 1.0)
+        return jnp.clip(S * inv_eps, -1.0, 1.0)
     raise ConfigError(f"unknown sign mode {mode!r}; allowed: {', '.join(SIGN_MODES)}")
+
+
+def switching(S, eps, mode: str):
+    """:func:`switch` with the boundary-layer width ``eps`` itself."""
+    return switch(S, 1.0 / jnp.asarray(eps), mode)
+
+
+def computed_force(L, meas, acc):
+    """Gamma = M(P^) acc + N(P^, dP^): the nominal model's inverse dynamics at the measured
+    pose (computed torque, and both sliding mode laws)."""
+    y = meas.P[1]
+    return inverse_dynamics_rows(L, y, meas.dP[1], strut(L.a2, y), acc)
 
 
 class Gains(eqx.Module):
@@ -92,11 +108,14 @@ def _per_axis(key, value, source, keys=()):
 
 
 class AbstractController(eqx.Module):
-    """A control law ``force(gains, measurement, reference, state) -> (force, dstate)``.
+    """A control law, written once on rows (``biglide_jax._rows``).
 
-    ``model`` is the nominal model the law uses (MODEL.md: the paper's masses, no
-    payload); ``sign`` is how ``sgn`` is evaluated. ``n_state`` is the size of the
-    controller's own state (integrators).
+    :meth:`prepare` turns the gains (and the nominal model) into per-rollout constants;
+    :meth:`law` maps ``(constants, measurement, reference, controller state)`` to
+    ``(force, d state/dt)``, all as rows of any batch shape; :meth:`force` is the same law
+    on the arrays of one member. ``model`` is the nominal model the law uses (MODEL.md:
+    the paper's masses, no payload); ``sign`` is how ``sgn`` is evaluated; ``n_state`` is
+    the size of the controller's own state (integrators).
     """
 
     # Array leaves (not Python floats), so jit traces the model instead of baking it in.
@@ -111,9 +130,22 @@ class AbstractController(eqx.Module):
         if self.sign not in SIGN_MODES:
             raise ConfigError(f"unknown sign mode {self.sign!r}; allowed: {', '.join(SIGN_MODES)}")
 
+    def prepare(self, gains) -> dict:
+        """The nominal model's constants ``L`` and the gains as pairs of rows ``g[key]``
+        (with ``g["ieps"] = 1/eps`` for a boundary layer)."""
+        g = {key: pair(getattr(gains, key)) for key in gains.KEYS}
+        if "eps" in g:
+            g["ieps"] = each(lambda e: 1.0 / e, g["eps"])
+        return dict(L=linkage(self.model), g=g)
+
     @abc.abstractmethod
+    def law(self, k, meas: Measurement, ref: RefSample, state):
+        """The actuator forces and the controller state's rate, as rows."""
+
     def force(self, gains, meas: Measurement, ref: RefSample, state):
-        """The actuator forces and the derivative of the controller state."""
+        """:meth:`law` on one member: arrays in, ``(force (2,), d state/dt (n_state,))`` out."""
+        F, dc = self.law(self.prepare(gains), meas.as_rows(), ref.as_rows(), rows(state))
+        return unpair(*F), (stack_rows(dc) if dc else state)
 
     @abc.abstractmethod
     def default_gains(self, omega: float, P0) -> Gains:

@@ -12,8 +12,8 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from ..model._dynamics import inverse_dynamics
-from ._base import AbstractController, Gains
+from .._rows import each
+from ._base import AbstractController, Gains, computed_force
 
 
 class CTCGains(Gains):
@@ -30,11 +30,13 @@ class CTC(AbstractController):
     gains_type = CTCGains
     n_state = 2
 
-    def force(self, gains, meas, ref, state):
-        e = ref.P - meas.P
-        de = ref.dP - meas.dP
-        lam = ref.ddP + gains.kd * de + gains.kp * e + gains.ki * state
-        return inverse_dynamics(self.model, meas.P, meas.dP, lam), e
+    def law(self, k, meas, ref, state):
+        g = k["g"]
+        e = each(lambda r, m: r - m, ref.P, meas.P)
+        de = each(lambda r, m: r - m, ref.dP, meas.dP)
+        lam = each(lambda dd, kd, de_, kp, e_, ki, c: dd + kd * de_ + kp * e_ + ki * c,
+                   ref.ddP, g["kd"], de, g["kp"], e, g["ki"], state)
+        return computed_force(k["L"], meas, lam), e
 
     def default_gains(self, omega, P0):
         one = jnp.ones(2)

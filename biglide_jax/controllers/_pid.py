@@ -17,8 +17,9 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
+from .._rows import each
 from ..model._dynamics import joint_inertia, operational_inertia
-from ..model._kinematics import igm, joint_force, joint_velocity
+from ..model._kinematics import igm_rows, joint_force_rows, joint_velocity_rows, strut
 from ._base import AbstractController, Gains
 
 
@@ -32,6 +33,11 @@ class PIDGains(Gains):
 def _triple_pole(omega, m_eq):
     m_eq = jnp.asarray(m_eq)
     return PIDGains(gp=3.0 * omega**2 * m_eq, gd=3.0 * omega * m_eq, gi=omega**3 * m_eq)
+
+
+def _pid(g, e, de, integral):
+    return each(lambda gp, e_, gd, de_, gi, c: gp * e_ + gd * de_ + gi * c,
+                g["gp"], e, g["gd"], de, g["gi"], integral)
 
 
 def _pid_poles(gains, m_eq):
@@ -49,10 +55,11 @@ class PIDJoint(AbstractController):
     def effective_mass(self, P0):
         return jnp.diagonal(joint_inertia(self.model, jnp.asarray(P0, dtype=float)))
 
-    def force(self, gains, meas, ref, state):
-        eq = igm(self.model, ref.P) - meas.q
-        deq = joint_velocity(self.model, ref.P, ref.dP) - meas.dq
-        return gains.gp * eq + gains.gd * deq + gains.gi * state, eq
+    def law(self, k, meas, ref, state):
+        Cd, iCd, _ = strut(k["L"].a2, ref.P[1])
+        eq = each(lambda d, m: d - m, igm_rows(Cd, ref.P[0]), meas.q)
+        deq = each(lambda d, m: d - m, joint_velocity_rows(ref.P[1], iCd, *ref.dP), meas.dq)
+        return _pid(k["g"], eq, deq, state), eq
 
     def default_gains(self, omega, P0):
         return _triple_pole(omega, self.effective_mass(P0))
@@ -71,11 +78,11 @@ class PIDOp(AbstractController):
     def effective_mass(self, P0):
         return jnp.diagonal(operational_inertia(self.model, jnp.asarray(P0, dtype=float)))
 
-    def force(self, gains, meas, ref, state):
-        ep = ref.P - meas.P
-        dep = ref.dP - meas.dP
-        F = gains.gp * ep + gains.gd * dep + gains.gi * state
-        return joint_force(self.model, meas.P, F), ep
+    def law(self, k, meas, ref, state):
+        ep = each(lambda r, m: r - m, ref.P, meas.P)
+        dep = each(lambda r, m: r - m, ref.dP, meas.dP)
+        C, _, iy = strut(k["L"].a2, meas.P[1])
+        return joint_force_rows(C, iy, _pid(k["g"], ep, dep, state)), ep
 
     def default_gains(self, omega, P0):
         return _triple_pole(omega, self.effective_mass(P0))

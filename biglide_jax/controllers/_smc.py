@@ -25,9 +25,10 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from ..model._dynamics import inverse_dynamics
 from .._errors import GainError
-from ._base import AbstractController, Gains, switching
+from .._rows import each
+from ..model._dynamics import operational_inertia
+from ._base import AbstractController, Gains, computed_force, switch
 
 DEFAULT_SWITCHING_GAIN = 40.0  # m/s^2
 DEFAULT_EPS = 0.05  # m/s
@@ -35,10 +36,15 @@ DEFAULT_EPS = 0.05  # m/s
 
 def payload_demand(model, P, dm):
     """The acceleration (m/s^2, per axis) the nominal model lacks to hold payload dm at P."""
-    from ..model._dynamics import operational_inertia
-
     Ms = operational_inertia(model, jnp.asarray(P, dtype=float))
     return jnp.abs(jnp.linalg.solve(Ms, jnp.array([0.0, dm * model.g])))
+
+
+def _sliding(meas, ref, slope):
+    """e = P^ - P_d, de, and the sliding variable S = de + slope e."""
+    e = each(lambda m, r: m - r, meas.P, ref.P)
+    de = each(lambda m, r: m - r, meas.dP, ref.dP)
+    return e, de, each(lambda de_, k_, e_: de_ + k_ * e_, de, slope, e)
 
 
 class SMCGains(Gains):
@@ -63,12 +69,13 @@ class SMC(AbstractController):
     name = "smc"
     gains_type = SMCGains
 
-    def force(self, gains, meas, ref, state):
-        e = meas.P - ref.P
-        de = meas.dP - ref.dP
-        S = de + gains.lam * e
-        v = ref.ddP - gains.lam * de - gains.k * S - gains.eta * switching(S, gains.eps, self.sign)
-        return inverse_dynamics(self.model, meas.P, meas.dP, v), state
+    def law(self, k, meas, ref, state):
+        g = k["g"]
+        e, de, S = _sliding(meas, ref, g["lam"])
+        v = each(lambda dd, lam, de_, k_, S_, eta, ie: dd - lam * de_ - k_ * S_
+                 - eta * switch(S_, ie, self.sign),
+                 ref.ddP, g["lam"], de, g["k"], S, g["eta"], g["ieps"])
+        return computed_force(k["L"], meas, v), ()
 
     def default_gains(self, omega, P0):
         one = jnp.ones(2)
@@ -85,13 +92,13 @@ class SMCBackstepping(AbstractController):
     name = "smc-bs"
     gains_type = SMCBSGains
 
-    def force(self, gains, meas, ref, state):
-        e = meas.P - ref.P
-        de = meas.dP - ref.dP
-        S = de + gains.k * e
-        psi = (ref.ddP - gains.k * de - e - gains.gamma * switching(S, gains.eps, self.sign)
-               - gains.beta * S)
-        return inverse_dynamics(self.model, meas.P, meas.dP, psi), state
+    def law(self, k, meas, ref, state):
+        g = k["g"]
+        e, de, S = _sliding(meas, ref, g["k"])
+        psi = each(lambda dd, k_, de_, e_, gam, S_, ie, beta: dd - k_ * de_ - e_
+                   - gam * switch(S_, ie, self.sign) - beta * S_,
+                   ref.ddP, g["k"], de, e, g["gamma"], S, g["ieps"], g["beta"])
+        return computed_force(k["L"], meas, psi), ()
 
     def default_gains(self, omega, P0):
         if omega <= 1.0:

@@ -1,31 +1,64 @@
-"""The one interface every plant implements, so any controller runs on any plant."""
+"""The one interface every plant implements, so any controller runs on any plant.
+
+A plant is written once, on rows (``biglide_jax._rows``): :meth:`AbstractPlant.prepare`
+computes its per-rollout constants, and :meth:`~AbstractPlant.field`,
+:meth:`~AbstractPlant.sense`, :meth:`~AbstractPlant.pose`, :meth:`~AbstractPlant.carts`
+work on a state given as a tuple of components of any common batch shape. Both drivers
+(diffrax per member, the fixed-step batch driver) and the per-member convenience methods
+(:meth:`~AbstractPlant.vector_field`, :meth:`~AbstractPlant.measure`, ...) compose those.
+"""
 
 from __future__ import annotations
 
 import abc
-from typing import ClassVar
+from typing import Any, ClassVar, NamedTuple
 
 import equinox as eqx
 import jax.numpy as jnp
 
-from ..model._kinematics import pose_flags
+from .._failure import FLAG_NONFINITE
+from .._rows import pair, rows, stack_rows, unpair
+from ..model._kinematics import pose_flags_rows
 from ..model._params import Params
 
 
 class Measurement(eqx.Module):
-    """What a controller sees: the pose, its velocity, and the joint positions/velocities."""
+    """What a controller sees: the pose, its velocity, and the joint positions/velocities.
 
-    P: jnp.ndarray
-    dP: jnp.ndarray
-    q: jnp.ndarray
-    dq: jnp.ndarray
+    Each field is a pair of rows ``(x, y)`` / ``(q_1, q_2)`` in the core, or a user-layout
+    array ``(..., 2)`` when it comes from :meth:`AbstractPlant.measure`.
+    """
+
+    P: Any
+    dP: Any
+    q: Any
+    dq: Any
+
+    def as_rows(self) -> "Measurement":
+        return Measurement(pair(self.P), pair(self.dP), pair(self.q), pair(self.dq))
+
+    def as_arrays(self) -> "Measurement":
+        return Measurement(*(unpair(*pair(v)) for v in (self.P, self.dP, self.q, self.dq)))
+
+
+class Limits(NamedTuple):
+    """The failure limits of a plant: workspace heights and the actuators' stroke (m)."""
+
+    y_min: Any
+    y_top: Any  # a - y_margin
+    stroke: Any
+
+
+def limits(params) -> Limits:
+    return Limits(params.y_min, params.a - params.y_margin, params.stroke)
 
 
 class AbstractPlant(eqx.Module):
     """A plant: a flat state ``[positions, velocities]`` and its vector field given a force.
 
-    ``params`` and ``dm`` are pytree leaves (a batch of perturbed plants vmaps over them);
-    every option that changes the equations is a static field.
+    ``params`` and ``dm`` are pytree leaves (a batch of perturbed plants vmaps over them,
+    or carries a leading batch axis into the fixed-step driver); every option that changes
+    the equations is a static field.
     """
 
     params: Params
@@ -37,26 +70,39 @@ class AbstractPlant(eqx.Module):
     def state_size(self) -> int:
         return 2 * self.n_pos
 
+    # ------------------------------------------------------------------ the core, on rows
     @abc.abstractmethod
-    def vector_field(self, state, force):
-        """d(state)/dt under the actuator forces ``force``."""
-
-    @abc.abstractmethod
-    def measure(self, state) -> Measurement:
-        """What the controllers see (MODEL.md's measurement option)."""
-
-    def measure_at(self, t, state) -> Measurement:
-        """The measurement at time ``t``; plants with a time-varying sensor model override it."""
-        return self.measure(state)
+    def prepare(self):
+        """The per-rollout constants (a pytree) that the row methods take as ``k``; the
+        default :meth:`flags` reads the failure :class:`Limits` from ``k["limits"]``."""
 
     @abc.abstractmethod
-    def end_effector(self, state):
-        """The true end-effector pose P (the criteria always use it)."""
+    def field(self, k, x, force):
+        """d(state)/dt as rows, under the actuator forces ``force`` (a pair of rows)."""
 
     @abc.abstractmethod
-    def actuator_positions(self, state):
-        """Cart (actuator) positions, for the stroke check."""
+    def sense(self, k, t, x) -> Measurement:
+        """What the controllers see at time ``t`` (MODEL.md's measurement option), as rows."""
 
+    @abc.abstractmethod
+    def pose(self, k, x):
+        """The true end-effector pose (x, y) (the criteria always use it)."""
+
+    @abc.abstractmethod
+    def carts(self, k, x):
+        """The cart (actuator) positions, for the stroke check."""
+
+    def flags(self, k, x):
+        """Integer failure bits of a state (0: fine): workspace, stroke, non-finite."""
+        lim = k["limits"]
+        bits = pose_flags_rows(self.pose(k, x)[1], self.carts(k, x), lim.y_min, lim.y_top,
+                               lim.stroke)
+        finite = jnp.isfinite(x[0])
+        for v in x[1:]:
+            finite = finite & jnp.isfinite(v)
+        return bits | (FLAG_NONFINITE * ~finite).astype(jnp.int32)
+
+    # ------------------------------------------------------------------ per member, arrays
     @abc.abstractmethod
     def rest_state(self, P0):
         """The plant's own static equilibrium at pose P0 under gravity (velocities zero)."""
@@ -65,17 +111,26 @@ class AbstractPlant(eqx.Module):
     def holding_force(self, P0):
         """The constant actuator forces that keep :meth:`rest_state` at rest."""
 
+    def vector_field(self, state, force):
+        """d(state)/dt of one state array under the forces ``force`` (shape (2,))."""
+        return stack_rows(self.field(self.prepare(), rows(state), pair(force)))
+
+    def measure_at(self, t, state) -> Measurement:
+        """The measurement at time ``t`` of one state, fields as arrays of shape (2,)."""
+        return self.sense(self.prepare(), t, rows(state)).as_arrays()
+
+    def measure(self, state) -> Measurement:
+        return self.measure_at(0.0, state)
+
+    def end_effector(self, state):
+        return unpair(*self.pose(self.prepare(), rows(state)))
+
+    def actuator_positions(self, state):
+        return unpair(*self.carts(self.prepare(), rows(state)))
+
+    def failure_flags(self, state):
+        return self.flags(self.prepare(), rows(state))
+
     def for_root_solve(self) -> "AbstractPlant":
         """The same plant with a single-valued force law at rest (used by equilibrium solves)."""
         return self
-
-    def failure_flags(self, state):
-        """Integer failure bits of a state (0: fine): workspace, stroke, non-finite."""
-        P = self.end_effector(state)
-        flags = pose_flags(self.params, P, self.actuator_positions(state))
-        nonfinite = ~jnp.all(jnp.isfinite(state))
-        return flags | (FLAG_NONFINITE * nonfinite).astype(jnp.int32)
-
-
-FLAG_NONFINITE = 8
-

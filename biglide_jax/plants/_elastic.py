@@ -16,14 +16,16 @@ from __future__ import annotations
 import equinox as eqx
 import jax.numpy as jnp
 
-from ..model._dynamics import forward_dynamics, nonlinear_forces
 from .._errors import ConfigError
+from .._rows import each, rows, unpair
+from ..model._dynamics import forward_dynamics_rows, linkage, nonlinear_forces, operational_inertia
+from ..model._kinematics import (
+    dgm_rows, igm, igm_rows, joint_velocity_rows, operational_velocity_rows, strut,
+)
 from ..model._params import as_jnp
-from ..model._kinematics import dgm, igm, joint_velocity, operational_velocity
-from ._base import AbstractPlant, Measurement
-from ._friction import exact_friction, smooth_friction
+from ._base import AbstractPlant, Measurement, limits
+from ._friction import FRICTION_LAWS, friction_constants
 
-FRICTIONS = {"smooth": smooth_friction, "exact": exact_friction, "none": None}
 MEASUREMENTS = ("link", "motor")
 
 
@@ -36,8 +38,8 @@ class ElasticPlant(AbstractPlant):
     gravity: bool = eqx.field(static=True)
 
     def __init__(self, params, dm=0.0, *, friction="smooth", measurement="link", gravity=True):
-        if friction not in FRICTIONS:
-            raise ConfigError(f"unknown friction {friction!r}; allowed: {', '.join(FRICTIONS)}")
+        if friction not in FRICTION_LAWS:
+            raise ConfigError(f"unknown friction {friction!r}; allowed: {', '.join(FRICTION_LAWS)}")
         if measurement not in MEASUREMENTS:
             raise ConfigError(
                 f"unknown measurement {measurement!r}; allowed: {', '.join(MEASUREMENTS)}"
@@ -48,36 +50,54 @@ class ElasticPlant(AbstractPlant):
         self.measurement = measurement
         self.gravity = gravity
 
+    def prepare(self):
+        p = self.params
+        return dict(L=linkage(p, self.dm, without_actuators=True), k_t=p.k_t, b_t=p.b_t, b=p.b,
+                    ima=1.0 / p.m_a, friction=friction_constants(p), limits=limits(p))
+
+    def _link(self, k, x):
+        """The strut geometry at the link pose, and the joint side of the springs q, dq."""
+        P, dP = x[2:4], x[6:8]
+        geo = strut(k["L"].a2, P[1])
+        return geo, igm_rows(geo[0], P[0]), joint_velocity_rows(P[1], geo[1], *dP)
+
+    def _spring(self, k, x, q, dq):
+        return each(lambda qa, q_, dqa, dq_: k["k_t"] * (qa - q_) + k["b_t"] * (dqa - dq_),
+                    x[0:2], q, x[4:6], dq)
+
+    def field(self, k, x, force):
+        P, dqa, dP = x[2:4], x[4:6], x[6:8]
+        geo, q, dq = self._link(k, x)
+        gt = self._spring(k, x, q, dq)
+        applied = each(lambda F, v, g: F - k["b"] * v - g, force, dqa, gt)
+        law = FRICTION_LAWS[self.friction]
+        if law is None:
+            ddqa = each(lambda a: a * k["ima"], applied)
+        else:
+            ddqa = each(lambda a, v: (a - law(k["friction"], v, a)) * k["ima"], applied, dqa)
+        ddP = forward_dynamics_rows(k["L"], P[1], dP[1], geo, gt)
+        return tuple(dqa) + tuple(dP) + ddqa + ddP
+
+    def sense(self, k, t, x):
+        qa, dqa = x[0:2], x[4:6]
+        if self.measurement == "link":
+            _, q, dq = self._link(k, x)
+            return Measurement(x[2:4], x[6:8], q, dq)
+        Ph = dgm_rows(k["L"].a2, *qa)
+        Ch, _, iyh = strut(k["L"].a2, Ph[1])
+        return Measurement(Ph, operational_velocity_rows(Ch, iyh, *dqa), qa, dqa)
+
+    def pose(self, k, x):
+        return x[2:4]
+
+    def carts(self, k, x):
+        return x[0:2]
+
     def joint_force(self, state):
         """Gamma_t, the force each elastic joint transmits to the linkage."""
-        qa, P, dqa, dP = state[0:2], state[2:4], state[4:6], state[6:8]
-        p = self.params
-        return p.k_t * (qa - igm(p, P)) + p.b_t * (dqa - joint_velocity(p, P, dP))
-
-    def vector_field(self, state, force):
-        p = self.params
-        P, dqa, dP = state[2:4], state[4:6], state[6:8]
-        gt = self.joint_force(state)
-        applied = force - p.b * dqa - gt
-        law = FRICTIONS[self.friction]
-        gf = 0.0 if law is None else law(p, dqa, applied)
-        ddqa = (applied - gf) / p.m_a
-        ddP = forward_dynamics(p, P, dP, gt, self.dm, linkage=True)
-        return jnp.concatenate([dqa, dP, ddqa, ddP])
-
-    def measure(self, state):
-        p = self.params
-        qa, P, dqa, dP = state[0:2], state[2:4], state[4:6], state[6:8]
-        if self.measurement == "link":
-            return Measurement(P, dP, igm(p, P), joint_velocity(p, P, dP))
-        P_hat = dgm(p, qa)
-        return Measurement(P_hat, operational_velocity(p, P_hat, dqa), qa, dqa)
-
-    def end_effector(self, state):
-        return state[2:4]
-
-    def actuator_positions(self, state):
-        return state[0:2]
+        k, x = self.prepare(), rows(state)
+        _, q, dq = self._link(k, x)
+        return unpair(*self._spring(k, x, q, dq))
 
     def holding_force(self, P0):
         P0 = jnp.asarray(P0, dtype=float)
@@ -98,8 +118,6 @@ class ElasticPlant(AbstractPlant):
 
     def energy(self, state):
         """Kinetic + spring + gravity energy (J); conserved when undamped and unforced."""
-        from ..model._dynamics import operational_inertia
-
         p = self.params
         qa, P, dqa, dP = state[0:2], state[2:4], state[4:6], state[6:8]
         Ms = operational_inertia(p, P, self.dm, linkage=True)

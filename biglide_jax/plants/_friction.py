@@ -17,6 +17,8 @@ Two variants:
 
 from __future__ import annotations
 
+from typing import Any, NamedTuple
+
 import jax.numpy as jnp
 
 # Karnopp band and the time constant with which a stuck cart's residual velocity decays.
@@ -24,18 +26,54 @@ V_STICK = 1e-4  # m/s
 TAU_STICK = 1e-3  # s
 
 
+class FrictionConstants(NamedTuple):
+    """The friction law's numbers, with the reciprocals computed once per rollout."""
+
+    Gfc: Any
+    dG: Any  # Gfs - Gfc
+    Gfs: Any
+    ivs: Any  # 1 / vs
+    ive: Any  # 1 / v_eps
+    m_a: Any
+
+
+def friction_constants(params) -> FrictionConstants:
+    return FrictionConstants(Gfc=params.Gfc, dG=params.Gfs - params.Gfc, Gfs=params.Gfs,
+                             ivs=1.0 / params.vs, ive=1.0 / params.v_eps, m_a=params.m_a)
+
+
+def _stribeck(k: FrictionConstants, v):
+    w = v * k.ivs
+    return k.Gfc + k.dG * jnp.exp(-(w * w))
+
+
+def smooth_law(k: FrictionConstants, v, applied):
+    """tanh-smoothed Stribeck friction; ``applied`` (the net other force) is unused."""
+    del applied
+    return _stribeck(k, v) * jnp.tanh(v * k.ive)
+
+
+def exact_law(k: FrictionConstants, v, applied):
+    """Karnopp stick-slip: ``applied`` is the net force on the cart without friction."""
+    slip = _stribeck(k, v) * jnp.sign(v)
+    stick = jnp.clip(applied + k.m_a * v / TAU_STICK, -k.Gfs, k.Gfs)
+    return jnp.where(jnp.abs(v) < V_STICK, stick, slip)
+
+
 def stribeck_magnitude(params, v):
-    return params.Gfc + (params.Gfs - params.Gfc) * jnp.exp(-((v / params.vs) ** 2))
+    """Gfc + (Gfs - Gfc) exp(-(v / vs)^2), the slip friction's magnitude (N)."""
+    return _stribeck(friction_constants(params), v)
 
 
 def smooth_friction(params, v, applied):
-    """tanh-smoothed Stribeck friction; ``applied`` (the net other force) is unused."""
-    del applied
-    return stribeck_magnitude(params, v) * jnp.tanh(v / params.v_eps)
+    """:func:`smooth_law` with the constants of ``params``."""
+    return smooth_law(friction_constants(params), v, applied)
 
 
 def exact_friction(params, v, applied):
-    """Karnopp stick-slip: ``applied`` is the net force on the cart without friction."""
-    slip = stribeck_magnitude(params, v) * jnp.sign(v)
-    stick = jnp.clip(applied + params.m_a * v / TAU_STICK, -params.Gfs, params.Gfs)
-    return jnp.where(jnp.abs(v) < V_STICK, stick, slip)
+    """:func:`exact_law` with the constants of ``params``."""
+    return exact_law(friction_constants(params), v, applied)
+
+
+# The friction options of the elastic plant (``none``: no Stribeck term, viscous b only).
+FRICTION_LAWS = {"smooth": smooth_law, "exact": exact_law, "none": None}

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from ..model._dynamics import forward_dynamics, nonlinear_forces
+from ..model._dynamics import forward_dynamics_rows, linkage, nonlinear_forces
+from ..model._kinematics import igm_rows, joint_velocity_rows, strut
 from ..model._params import as_jnp
-from ..model._kinematics import igm, joint_velocity
-from ._base import AbstractPlant, Measurement
+from ._base import AbstractPlant, Measurement, limits
 
 
 class RigidPlant(AbstractPlant):
@@ -19,20 +19,24 @@ class RigidPlant(AbstractPlant):
         self.params = as_jnp(params)
         self.dm = jnp.asarray(dm, dtype=float)
 
-    def vector_field(self, state, force):
-        P, dP = state[:2], state[2:]
-        ddP = forward_dynamics(self.params, P, dP, force, self.dm)
-        return jnp.concatenate([dP, ddP])
+    def prepare(self):
+        return dict(L=linkage(self.params, self.dm), limits=limits(self.params))
 
-    def measure(self, state):
-        P, dP = state[:2], state[2:]
-        return Measurement(P, dP, igm(self.params, P), joint_velocity(self.params, P, dP))
+    def field(self, k, x, force):
+        P, dP = x[:2], x[2:]
+        geo = strut(k["L"].a2, P[1])
+        return tuple(dP) + forward_dynamics_rows(k["L"], P[1], dP[1], geo, force)
 
-    def end_effector(self, state):
-        return state[:2]
+    def sense(self, k, t, x):
+        P, dP = x[:2], x[2:]
+        C, iC, _ = strut(k["L"].a2, P[1])
+        return Measurement(P, dP, igm_rows(C, P[0]), joint_velocity_rows(P[1], iC, *dP))
 
-    def actuator_positions(self, state):
-        return igm(self.params, state[:2])
+    def pose(self, k, x):
+        return x[:2]
+
+    def carts(self, k, x):
+        return igm_rows(strut(k["L"].a2, x[1])[0], x[0])
 
     def rest_state(self, P0):
         P0 = jnp.asarray(P0, dtype=float)

@@ -2,11 +2,28 @@
 
 from __future__ import annotations
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from .._rows import rows
 from ._base import AbstractPlant, Measurement
+
+
+def _quantise(v, quantum):
+    safe = jnp.where(quantum > 0, quantum, 1.0)
+    return jnp.where(quantum > 0, jnp.round(v / safe) * quantum, v)
+
+
+def _normal4(key, i):
+    """Four standard normal draws per member from ``fold_in(key, i)``, as four rows.
+
+    ``key`` is one PRNG key (shape (2,)) or, in the fixed-step batch driver, one per
+    member (shape (B, 2)); ``i`` broadcasts against the members."""
+    if key.ndim == 1:
+        return rows(jax.random.normal(jax.random.fold_in(key, i), (4,)))
+    i = jnp.broadcast_to(i, key.shape[:-1])
+    draws = jax.vmap(lambda k, j: jax.random.normal(jax.random.fold_in(k, j), (4,)))(key, i)
+    return rows(draws.T)
 
 
 class SensedPlant(AbstractPlant):
@@ -39,28 +56,27 @@ class SensedPlant(AbstractPlant):
     def n_pos(self):
         return self.inner.n_pos
 
-    def _sense(self, x):
-        q = jnp.where(self.quantum > 0, jnp.round(x / jnp.where(self.quantum > 0, self.quantum, 1.0))
-                      * self.quantum, x)
-        return q
+    def prepare(self):
+        return dict(inner=self.inner.prepare(), quantum=self.quantum, noise=self.noise,
+                    noise_rate=self.noise_rate, key=self.key)
 
-    def measure_at(self, t, state):
-        m = self.inner.measure(state)
-        k = jax.random.fold_in(self.key, jnp.floor(t * self.noise_rate).astype(jnp.int32))
-        n = self.noise * jax.random.normal(k, (4,))
-        return Measurement(self._sense(m.P) + n[:2], m.dP, self._sense(m.q) + n[2:], m.dq)
+    def field(self, k, x, force):
+        return self.inner.field(k["inner"], x, force)
 
-    def measure(self, state):
-        return self.measure_at(0.0, state)
+    def sense(self, k, t, x):
+        m = self.inner.sense(k["inner"], t, x)
+        n = _normal4(k["key"], jnp.floor(t * k["noise_rate"]).astype(jnp.int32))
+        noisy = [_quantise(v, k["quantum"]) + k["noise"] * n_ for v, n_ in zip(m.P + m.q, n)]
+        return Measurement(tuple(noisy[:2]), m.dP, tuple(noisy[2:]), m.dq)
 
-    def vector_field(self, state, force):
-        return self.inner.vector_field(state, force)
+    def pose(self, k, x):
+        return self.inner.pose(k["inner"], x)
 
-    def end_effector(self, state):
-        return self.inner.end_effector(state)
+    def carts(self, k, x):
+        return self.inner.carts(k["inner"], x)
 
-    def actuator_positions(self, state):
-        return self.inner.actuator_positions(state)
+    def flags(self, k, x):
+        return self.inner.flags(k["inner"], x)
 
     def rest_state(self, P0):
         return self.inner.rest_state(P0)
@@ -70,6 +86,3 @@ class SensedPlant(AbstractPlant):
 
     def for_root_solve(self):
         return self.inner.for_root_solve()
-
-    def failure_flags(self, state):
-        return self.inner.failure_flags(state)

@@ -1,5 +1,9 @@
 r"""The closed loop: plant, controller and reference in one vector field, solved by diffrax.
 
+:class:`ClosedLoop` composes the one closed-loop field from the plant's, the
+controller's and the reference's row methods and the criteria: the same field that the
+fixed-step batch driver (:mod:`._fixedstep`) integrates for a whole batch.
+
 The state is ``(plant state, controller state, cost)`` where the cost accumulators
 integrate the paper's criteria (eqs. 37-38) as extra ODE states:
 
@@ -23,119 +27,36 @@ Everything is elementwise, so under ``vmap`` a failing member never changes the 
 
 from __future__ import annotations
 
-from typing import ClassVar
-
-import equinox as eqx
 import diffrax
+import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optimistix as optx
 
-from ..controllers import AbstractController
 from .._errors import ConfigError
-from ..model._kinematics import FLAG_HIGH, FLAG_LOW, FLAG_STROKE
+from .._failure import (
+    FAILURE_REASONS, FAILURE_TEXT, FLAG_NO_EQUILIBRIUM, FLAG_SOLVER, failure_reason,
+)
+from .._rows import rows, stack_rows
+from ..controllers import AbstractController
 from ..plants import AbstractPlant
-from ..plants._base import FLAG_NONFINITE
-from ..trajectories._trajectories import AbstractTrajectory, Hold, RefSample
+from ..trajectories import AbstractTrajectory, Hold, RefSample
+from ._solver import SOLVERS, SolverConfig
 
-FLAG_SOLVER = 16
-FLAG_NO_EQUILIBRIUM = 32
-
-FAILURE_REASONS = {
-    FLAG_LOW: "low_singularity",
-    FLAG_HIGH: "high_singularity",
-    FLAG_STROKE: "stroke",
-    FLAG_NONFINITE: "nonfinite",
-    FLAG_SOLVER: "solver",
-    FLAG_NO_EQUILIBRIUM: "no_equilibrium",
-}
-FAILURE_TEXT = {
-    "low_singularity": "the end effector reached the low-singularity margin (y <= y_min)",
-    "high_singularity": "the end effector reached the high-singularity margin (y >= a - y_margin)",
-    "stroke": "an actuator left its stroke (|q_a| > stroke)",
-    "nonfinite": "the state stopped being finite",
-    "solver": "the solver gave up (too many steps or step size too small)",
-    "no_equilibrium": "no closed-loop rest state holding the start pose exists in the workspace",
-}
+__all__ = [
+    "FAILURE_REASONS", "FAILURE_TEXT", "SOLVERS", "STARTS", "ClosedLoop", "Rollout",
+    "SolverConfig", "criteria_rates", "equilibrium_state", "failure_reason", "initial_state",
+    "linearised_eigenvalues", "rollout",
+]
 
 STARTS = ("equilibrium", "rest")
-SOLVERS = {
-    "tsit5": diffrax.Tsit5,
-    "dopri5": diffrax.Dopri5,
-    "dopri8": diffrax.Dopri8,
-    "heun": diffrax.Heun,
-    "rk4": None,  # classic fixed-step RK4, built below
-}
 
 
-def failure_reason(code) -> str:
-    """The failure code as a ``+``-joined list of reasons ("" when stable)."""
-    code = int(code)
-    return "+".join(name for bit, name in FAILURE_REASONS.items() if code & bit)
-
-
-_RK4_TABLEAU = diffrax.ButcherTableau(
-    c=np.array([0.5, 0.5, 1.0]),
-    b_sol=np.array([1 / 6, 1 / 3, 1 / 3, 1 / 6]),
-    b_error=np.zeros(4),
-    a_lower=(np.array([0.5]), np.array([0.0, 0.5]), np.array([0.0, 0.0, 1.0])),
-)
-
-
-def _linear_interpolation(*, t0, t1, y0, y1, k=None):
-    del k  # the stages of RK4 give no cheap dense output: interpolate linearly
-    return diffrax.LocalLinearInterpolation(t0=t0, t1=t1, y0=y0, y1=y1)
-
-
-class _RK4(diffrax.AbstractERK):
-    """Classic fourth-order Runge-Kutta (fixed step only)."""
-
-    tableau: ClassVar[diffrax.ButcherTableau] = _RK4_TABLEAU
-    interpolation_cls: ClassVar = staticmethod(_linear_interpolation)
-
-    def order(self, terms):
-        return 4
-
-
-def _rk4():
-    return _RK4()
-
-
-class SolverConfig(eqx.Module):
-    """How the closed loop is integrated. ``dt`` set: fixed steps; otherwise adaptive.
-
-    The defaults (Tsit5, rtol 1e-7, atol 1e-10) keep the criteria converged to well
-    under 0.1 % (``tests/test_closedloop.py`` halves them and checks).
-    """
-
-    solver: str = eqx.field(static=True, default="tsit5")
-    rtol: float = eqx.field(static=True, default=1e-7)
-    atol: float = eqx.field(static=True, default=1e-10)
-    dt: float | None = eqx.field(static=True, default=None)
-    max_steps: int = eqx.field(static=True, default=20000)
-    adjoint: str = eqx.field(static=True, default="reverse")
-
-    def __check_init__(self):
-        if self.solver not in SOLVERS:
-            raise ConfigError(f"unknown solver {self.solver!r}; allowed: {', '.join(SOLVERS)}")
-        if self.adjoint not in ("reverse", "forward"):
-            raise ConfigError(f"unknown adjoint {self.adjoint!r}; allowed: reverse, forward")
-        if self.solver in ("rk4", "heun") and self.dt is None:
-            raise ConfigError(f"solver {self.solver!r} needs a fixed step dt")
-        if self.dt is not None and not self.dt > 0:
-            raise ConfigError(f"fixed step dt = {self.dt} must be > 0")
-
-    def make_solver(self):
-        return _rk4() if self.solver == "rk4" else SOLVERS[self.solver]()
-
-    def controller(self):
-        if self.dt is not None:
-            return diffrax.ConstantStepSize()
-        return diffrax.PIDController(rtol=self.rtol, atol=self.atol)
-
-    def make_adjoint(self):
-        return diffrax.ForwardMode() if self.adjoint == "forward" else diffrax.RecursiveCheckpointAdjoint()
+def criteria_rates(P_ref, P, force):
+    """The integrands of the paper's criteria (eqs. 37-38): ``|P_d - P|`` with the *true*
+    pose, and ``Gamma^2``, as four rows (IAE_x, IAE_y, ISV_1, ISV_2)."""
+    return (jnp.abs(P_ref[0] - P[0]), jnp.abs(P_ref[1] - P[1]), force[0] * force[0],
+            force[1] * force[1])
 
 
 class Rollout(eqx.Module):
@@ -164,27 +85,53 @@ class Rollout(eqx.Module):
 
 
 class ClosedLoop(eqx.Module):
+    """Plant, controller (with its gains) and reference: the closed-loop vector field.
+
+    :meth:`prepare` computes every per-rollout constant once; :meth:`field` is the field
+    on rows (``biglide_jax._rows``), the one both drivers integrate; :meth:`vector_field`
+    is diffrax's term on one member's ``(plant state, controller state, criteria)``.
+    """
+
     plant: AbstractPlant
     controller: AbstractController
     gains: eqx.Module
     trajectory: AbstractTrajectory
 
-    def outputs(self, t, x, c):
-        ref = self.trajectory(t)
-        F, dc = self.controller.force(self.gains, self.plant.measure_at(t, x), ref, c)
+    def prepare(self) -> dict:
+        return dict(plant=self.plant.prepare(), controller=self.controller.prepare(self.gains),
+                    trajectory=self.trajectory.prepare())
+
+    def outputs(self, k, t, x, c):
+        """The reference, the force and the controller state's rate at ``t``, as rows."""
+        ref = self.trajectory.sample(k["trajectory"], t)
+        meas = self.plant.sense(k["plant"], t, x)
+        F, dc = self.controller.law(k["controller"], meas, ref, c)
         return ref, F, dc
 
-    def vector_field(self, t, y, _):
-        x, c, _cost = y
-        ref, F, dc = self.outputs(t, x, c)
-        err = ref.P - self.plant.end_effector(x)
-        return self.plant.vector_field(x, F), dc, jnp.concatenate([jnp.abs(err), F * F])
+    def field(self, k, t, x, c):
+        """``(d plant state, d controller state, criteria rates)``, each a tuple of rows."""
+        ref, F, dc = self.outputs(k, t, x, c)
+        dx = self.plant.field(k["plant"], x, F)
+        return dx, tuple(dc), criteria_rates(ref.P, self.plant.pose(k["plant"], x), F)
 
-    def held_vector_field(self, t, y, F):
-        """The plant under a held force (sampled control); cost as in ``vector_field``."""
-        x, _cost = y
-        err = self.trajectory(t).P - self.plant.end_effector(x)
-        return self.plant.vector_field(x, F), jnp.concatenate([jnp.abs(err), F * F])
+    def held_field(self, k, t, x, F):
+        """The plant under a held force (sampled control), and the criteria rates."""
+        ref = self.trajectory.sample(k["trajectory"], t)
+        return self.plant.field(k["plant"], x, F), criteria_rates(ref.P, self.plant.pose(k["plant"], x), F)
+
+    def vector_field(self, t, y, k=None):
+        """diffrax's term: ``y = (x, c, cost)`` arrays, ``k`` the prepared constants
+        (computed here when not given)."""
+        k = self.prepare() if k is None else k
+        x, c, _ = y
+        dx, dc, dcost = self.field(k, t, rows(x), rows(c))
+        return stack_rows(dx), (stack_rows(dc) if dc else c), stack_rows(dcost)
+
+    def held_vector_field(self, t, y, args):
+        """diffrax's term of a sample interval: ``y = (x, cost)``, ``args = (k, force)``."""
+        k, F = args
+        dx, dcost = self.held_field(k, t, rows(y[0]), F)
+        return stack_rows(dx), stack_rows(dcost)
 
 
 def equilibrium_state(plant, controller, gains, P0, *, max_steps: int = 100):
@@ -241,7 +188,7 @@ def _solve(term, y0, t0, t1, args, cfg: SolverConfig, event, saveat):
     dt0 = cfg.dt if cfg.dt is not None else 1e-3
     return diffrax.diffeqsolve(
         term, cfg.make_solver(), t0, t1, dt0, y0, args=args, saveat=saveat,
-        stepsize_controller=cfg.controller(), adjoint=cfg.make_adjoint(), event=event,
+        stepsize_controller=cfg.step_size_controller(), adjoint=cfg.make_adjoint(), event=event,
         max_steps=cfg.max_steps, throw=False,
     )
 
@@ -269,17 +216,19 @@ def rollout(plant: AbstractPlant, controller: AbstractController, gains, traject
 
 def _continuous(loop, x0, c0, flag0, T, cfg, n_save):
     term = diffrax.ODETerm(loop.vector_field)
+    k = loop.prepare()
     y0 = (x0, c0, jnp.zeros(4))
     if n_save > 0:
-        def save_fn(t, y, args):
-            ref, F, _ = loop.outputs(t, y[0], y[1])
-            return loop.plant.end_effector(y[0]), ref.P, F, y
+        def save_fn(t, y, k):
+            ref, F, _ = loop.outputs(k, t, rows(y[0]), rows(y[1]))
+            return (stack_rows(loop.plant.pose(k["plant"], rows(y[0]))), stack_rows(ref.P),
+                    stack_rows(F), y)
 
         saveat = diffrax.SaveAt(subs=[diffrax.SubSaveAt(t1=True),
                                       diffrax.SubSaveAt(ts=jnp.linspace(0.0, T, n_save), fn=save_fn)])
     else:
         saveat = diffrax.SaveAt(t1=True)
-    sol = _solve(term, y0, 0.0, T, None, cfg, _event(loop.plant), saveat)
+    sol = _solve(term, y0, 0.0, T, k, cfg, _event(loop.plant), saveat)
     final = sol.ys[0] if n_save > 0 else sol.ys
     xT, _, cost = (leaf[-1] for leaf in final)
     t_end = (sol.ts[0] if n_save > 0 else sol.ts)[-1]
@@ -299,19 +248,21 @@ def _sampled(loop, x0, c0, flag0, T, rate, cfg, n_save):
     h = T / n
     term = diffrax.ODETerm(loop.held_vector_field)
     event = _event(loop.plant)
+    k = loop.prepare()
 
-    def step(carry, k):
+    def step(carry, i):
         x, c, cost, flags, t_end = carry
-        t0 = k * h
-        ref, F, dc = loop.outputs(t0, x, c)
-        sol = _solve(term, (x, cost), t0, t0 + h, F, cfg, event, diffrax.SaveAt(t1=True))
+        t0 = i * h
+        ref, F, dc = loop.outputs(k, t0, rows(x), rows(c))
+        sol = _solve(term, (x, cost), t0, t0 + h, (k, F), cfg, event, diffrax.SaveAt(t1=True))
         x1, cost1 = (leaf[-1] for leaf in sol.ys)
         new = loop.plant.failure_flags(x1) | _solver_flag(sol.result)
         alive = flags == 0
         keep = lambda a, b: jnp.where(alive, a, b)
-        carry = (keep(x1, x), keep(c + h * dc, c), keep(cost1, cost), keep(new, flags),
+        c1 = c + h * stack_rows(dc) if dc else c
+        carry = (keep(x1, x), keep(c1, c), keep(cost1, cost), keep(new, flags),
                  keep(sol.ts[-1], t_end))
-        samples = (t0, loop.plant.end_effector(x), ref.P, F)
+        samples = (t0, loop.plant.end_effector(x), stack_rows(ref.P), stack_rows(F))
         return carry, tuple(jnp.where(alive, v, jnp.inf) for v in samples)
 
     init = (x0, c0, jnp.zeros(4), flag0, jnp.asarray(0.0))
@@ -333,7 +284,7 @@ def linearised_eigenvalues(plant, controller, gains, P0):
     n = x.shape[0]
 
     def field(z):
-        dx, dc, _ = loop.vector_field(0.0, (z[:n], z[n:], jnp.zeros(4)), None)
+        dx, dc, _ = loop.vector_field(0.0, (z[:n], z[n:], jnp.zeros(4)))
         return jnp.concatenate([dx, dc])
 
     A = jax.jacfwd(field)(jnp.concatenate([x, c]))

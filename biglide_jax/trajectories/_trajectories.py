@@ -9,7 +9,7 @@ acceleration at both ends) is :math:`P_d(t) = P_0 + (P_1 - P_0)\,s(\tau)`,
 from __future__ import annotations
 
 import abc
-from typing import Callable
+from typing import Any, Callable
 
 import equinox as eqx
 import jax
@@ -17,35 +17,54 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._errors import ConfigError, WorkspaceError
+from .._rows import each, pair, rows, unpair
 from ..model._kinematics import check_pose, pose_flags
 
 
 class RefSample(eqx.Module):
-    """The reference at one instant: pose, velocity and acceleration."""
+    """The reference at one instant: pose, velocity and acceleration.
 
-    P: jnp.ndarray
-    dP: jnp.ndarray
-    ddP: jnp.ndarray
+    Each field is a pair of rows ``(x, y)`` in the core (:meth:`AbstractTrajectory.sample`)
+    or a user-layout array of shape ``(..., 2)`` (calling the trajectory)."""
+
+    P: Any
+    dP: Any
+    ddP: Any
+
+    def as_rows(self) -> "RefSample":
+        return RefSample(pair(self.P), pair(self.dP), pair(self.ddP))
 
 
 class AbstractTrajectory(eqx.Module):
-    """A reference over ``[0, horizon]``; calling it at ``t`` gives a :class:`RefSample`."""
+    """A reference over ``[0, horizon]``.
+
+    :meth:`prepare` gives its per-rollout constants, :meth:`sample` the reference at ``t``
+    as rows (what the closed loop uses); calling it at ``t`` gives a :class:`RefSample` of
+    arrays of shape (2,).
+    """
 
     horizon: float = eqx.field(static=True)
 
+    def prepare(self):
+        return {}
+
     @abc.abstractmethod
-    def __call__(self, t) -> RefSample: ...
+    def sample(self, k, t) -> RefSample: ...
+
+    def __call__(self, t) -> RefSample:
+        r = self.sample(self.prepare(), t)
+        return RefSample(unpair(*r.P), unpair(*r.dP), unpair(*r.ddP))
 
     @property
     @abc.abstractmethod
     def start(self): ...
 
 
-def _quintic_profile(t, move_time):
-    tau = jnp.clip(t / move_time, 0.0, 1.0)
+def _quintic_profile(t, inv_move_time):
+    tau = jnp.clip(t * inv_move_time, 0.0, 1.0)
     s = tau**3 * (10.0 + tau * (-15.0 + 6.0 * tau))
-    ds = 30.0 * tau**2 * (1.0 - tau) ** 2 / move_time
-    dds = 60.0 * tau * (1.0 - tau) * (1.0 - 2.0 * tau) / move_time**2
+    ds = 30.0 * tau**2 * (1.0 - tau) ** 2 * inv_move_time
+    dds = 60.0 * tau * (1.0 - tau) * (1.0 - 2.0 * tau) * inv_move_time**2
     return s, ds, dds
 
 
@@ -62,10 +81,15 @@ class Quintic(AbstractTrajectory):
         self.move_time = jnp.asarray(move_time, dtype=float)
         self.horizon = float(horizon)
 
-    def __call__(self, t):
-        s, ds, dds = _quintic_profile(t, self.move_time)
-        d = self.P1 - self.P0
-        return RefSample(self.P0 + d * s, d * ds, d * dds)
+    def prepare(self):
+        P0, P1 = pair(self.P0), pair(self.P1)
+        return dict(P0=P0, d=(P1[0] - P0[0], P1[1] - P0[1]), imt=1.0 / self.move_time)
+
+    def sample(self, k, t):
+        s, ds, dds = _quintic_profile(t, k["imt"])
+        P0, d = k["P0"], k["d"]
+        return RefSample(each(lambda p, d_: p + d_ * s, P0, d), each(lambda d_: d_ * ds, d),
+                         each(lambda d_: d_ * dds, d))
 
     @property
     def start(self):
@@ -81,13 +105,13 @@ class Path(AbstractTrajectory):
         self.fn = fn
         self.horizon = float(horizon)
 
-    def __call__(self, t):
+    def sample(self, k, t):
         t = jnp.asarray(t, dtype=float)
         f = lambda s: jnp.asarray(self.fn(s), dtype=float)
         df = lambda s: jax.jvp(f, (s,), (jnp.ones_like(s),))[1]
         P, dP = jax.jvp(f, (t,), (jnp.ones_like(t),))
         ddP = jax.jvp(df, (t,), (jnp.ones_like(t),))[1]
-        return RefSample(P, dP, ddP)
+        return RefSample(tuple(rows(P)), tuple(rows(dP)), tuple(rows(ddP)))
 
     @property
     def start(self):
@@ -103,9 +127,12 @@ class Hold(AbstractTrajectory):
         self.P = jnp.asarray(P, dtype=float)
         self.horizon = float(horizon)
 
-    def __call__(self, t):
-        z = jnp.zeros_like(self.P)
-        return RefSample(self.P, z, z)
+    def prepare(self):
+        return dict(P=pair(self.P))
+
+    def sample(self, k, t):
+        zero = each(lambda p: jnp.zeros_like(p), k["P"])
+        return RefSample(k["P"], zero, zero)
 
     @property
     def start(self):

@@ -1,8 +1,10 @@
-"""The throughput path (``bj.batched_rollout``) against the modular closed loop.
+"""The fixed-step batch driver (``bj.batched_rollout``) against the per-member closed loop.
 
-* The fused vector field equals ``ClosedLoop.vector_field`` (plant + measurement + controller
-  + reference + cost, written module by module) to rounding, for every plant, friction
-  law, measurement, controller, sign mode and reference kind, at random states.
+* The closed-loop field on batch-last rows (a ``(n, B)`` state, plants, gains and
+  references batched along their leading axis) equals ``ClosedLoop.vector_field`` of each
+  member alone, for every plant, friction law, measurement, controller, sign mode and
+  reference kind, at random states (the physics itself is checked against the
+  independent NumPy model in ``tests/test_reference_field.py``).
 * ``batched_rollout`` equals ``jax.vmap(rollout)`` with the same fixed-step solver:
   criteria, final states, failure bits and failure times, members batched along any of
   plant, gains and trajectory, a failing member next to a stable one, the generic
@@ -22,7 +24,7 @@ import numpy as np
 import pytest
 
 import biglide_jax as bj
-import biglide_jax.sim._fastloop as fl
+import biglide_jax.sim._adjoint as adjoint_module
 from biglide_jax.sim._closedloop import ClosedLoop
 
 PARAMS = bj.paper_params()
@@ -60,35 +62,50 @@ def _random_states(plant, ctrl, n, key):
 
 @pytest.mark.parametrize("case", CASES, ids=["-".join(c) for c in CASES])
 @pytest.mark.parametrize("traj", ["quintic", "hold"])
-def test_fused_field_equals_modular_field(case, traj):
+def test_batch_last_field_equals_member_field(case, traj):
     pname, cname, sign = case
-    plant = PLANTS[pname]
     ctrl = bj.make_controller(cname, PARAMS, sign=sign)
-    tr = SHORT if traj == "quintic" else bj.Hold((0.01, 0.035), horizon=0.4)
-    g = ctrl.default_gains(10.0, tr.start)
-    n = 32
-    Z = _random_states(plant, ctrl, n, hash(case) % 2**32)
-    nx, nc = plant.state_size, ctrl.n_state
+    n = 16
+    base = PLANTS[pname]
+    # every member its own payload, gains and reference: the batch-last constants must
+    # broadcast member by member
+    plants = bj.stack([eqx.tree_at(lambda p: p.dm, base, base.dm + 0.01 * i) for i in range(n)])
+    shift = [np.array([1e-3 * i, -5e-4 * i]) for i in range(n)]
+    if traj == "quintic":
+        trs = bj.stack([bj.Quintic(SHORT.P0 + d, SHORT.P1 - d, 0.3 + 0.01 * i, horizon=0.4)
+                        for i, d in enumerate(shift)])
+    else:
+        trs = bj.stack([bj.Hold(np.array([0.01, 0.035]) + d, horizon=0.4) for d in shift])
+    g0 = ctrl.default_gains(10.0, SHORT.start)
+    gains = bj.stack([g0.replace(**{k: getattr(g0, k) * jnp.array([1.0 + 0.02 * i, 1.0 - 0.01 * i])
+                                    for k in g0.KEYS}) for i in range(n)])
+    Z = _random_states(base, ctrl, n, CASES.index(case))
+    nx, nc = base.state_size, ctrl.n_state
     for t in (0.0, 0.1234, 0.35):
-        def modular(z):
-            dx, dc, dcost = ClosedLoop(plant, ctrl, g, tr).vector_field(
-                t, (z[:nx], z[nx:nx + nc], z[nx + nc:]), None)
+        def member(pl, g, tr, z):
+            dx, dc, dcost = bj.ClosedLoop(pl, ctrl, g, tr).vector_field(
+                t, (z[:nx], z[nx:nx + nc], z[nx + nc:]))
             return jnp.concatenate([dx, dc, dcost])
 
-        want = np.asarray(jax.vmap(modular)(jnp.asarray(Z)))
-        coef = fl._prepare(plant, ctrl, g, tr)
-        fused = fl._fused_for(plant, ctrl, tr)
-        got = fused(coef, t, tuple(jnp.asarray(Z[:, i]) for i in range(Z.shape[1])))
-        got = np.stack([np.broadcast_to(np.asarray(v), (n,)) for v in got], 1)
+        want = np.asarray(jax.vmap(member)(plants, gains, trs, jnp.asarray(Z)))
+        loop = bj.ClosedLoop(plants, ctrl, gains, trs)
+        rows = tuple(jnp.asarray(Z[:, i]) for i in range(Z.shape[1]))
+        dx, dc, dcost = loop.field(loop.prepare(), t, rows[:nx], rows[nx:nx + nc])
+        got = np.stack([np.broadcast_to(np.asarray(v), (n,)) for v in dx + dc + dcost], 1)
         scale = np.max(np.abs(want), axis=0) + 1e-300
-        np.testing.assert_array_less(np.abs(got - want) / scale, 1e-11, err_msg=f"t={t}")
+        np.testing.assert_array_less(np.abs(got - want) / scale, 1e-12, err_msg=f"t={t}")
 
 
 def _vmap_rollout(plant, ctrl, gains, traj, axes, solver, start="equilibrium"):
-    def one(pl, g, tr):
-        return bj.rollout(pl, ctrl, g, tr, solver=solver, start=start)
+    # The controller is an argument, as in batched_rollout, not a closed-over constant:
+    # XLA would fold its model's constants and round them differently.
+    def run(c, pl_, g_, tr_):
+        def one(pl, g, tr):
+            return bj.rollout(pl, c, g, tr, solver=solver, start=start)
 
-    return jax.tree.map(np.asarray, eqx.filter_jit(jax.vmap(one, in_axes=axes))(plant, gains, traj))
+        return jax.vmap(one, in_axes=axes)(pl_, g_, tr_)
+
+    return jax.tree.map(np.asarray, eqx.filter_jit(run)(ctrl, plant, gains, traj))
 
 
 def _assert_same(got, want, rtol=1e-9):
@@ -113,7 +130,7 @@ def test_batched_rollout_equals_vmapped_rollout(cname):
     plant = bj.ElasticPlant(P06, 0.0)
     ctrl = bj.make_controller(cname, PARAMS)
     gains = _gain_set(ctrl, SHORT, 3)
-    got = eqx.filter_jit(fl.batched_rollout)(plant, ctrl, gains, SHORT, solver=FIXED)
+    got = eqx.filter_jit(bj.batched_rollout)(plant, ctrl, gains, SHORT, solver=FIXED)
     want = _vmap_rollout(plant, ctrl, gains, SHORT, (None, 0, None), FIXED)
     assert np.all(want.failure == 0)
     _assert_same(got, want)
@@ -125,7 +142,7 @@ def test_batched_over_plants_and_trajectories_rk4():
     trajs = bj.stack([bj.Quintic((-0.04, 0.025), (x, 0.03), 0.3, 0.4) for x in (0.0, 0.02, 0.04)])
     g = ctrl.default_gains(10.0, SHORT.start)
     cfg = bj.SolverConfig(solver="rk4", dt=1e-3)
-    got = eqx.filter_jit(fl.batched_rollout)(plants, ctrl, g, trajs, in_axes=(0, None, 0), solver=cfg)
+    got = eqx.filter_jit(bj.batched_rollout)(plants, ctrl, g, trajs, in_axes=(0, None, 0), solver=cfg)
     want = _vmap_rollout(plants, ctrl, g, trajs, (0, None, 0), cfg)
     _assert_same(got, want)
 
@@ -137,7 +154,7 @@ def test_failing_member_is_flagged_like_rollout():
     ctrl = bj.make_controller("ctc", PARAMS)
     traj = bj.paper_trajectory("T1", horizon=0.6)
     g = ctrl.default_gains(10.0, traj.start)
-    got = eqx.filter_jit(fl.batched_rollout)(plants, ctrl, g, traj, in_axes=(0, None, None),
+    got = eqx.filter_jit(bj.batched_rollout)(plants, ctrl, g, traj, in_axes=(0, None, None),
                                              solver=FIXED, start="rest")
     want = _vmap_rollout(plants, ctrl, g, traj, (0, None, None), FIXED, start="rest")
     assert want.failure[0] == 0 and want.failure[1] != 0
@@ -150,11 +167,11 @@ def test_partial_last_step_and_max_steps():
     traj = bj.Quintic((-0.04, 0.025), (0.04, 0.03), move_time=0.3, horizon=0.3455)
     gains = _gain_set(ctrl, traj, 2)
     cfg = bj.SolverConfig(solver="rk4", dt=1e-3)
-    got = eqx.filter_jit(fl.batched_rollout)(plant, ctrl, gains, traj, solver=cfg)
+    got = eqx.filter_jit(bj.batched_rollout)(plant, ctrl, gains, traj, solver=cfg)
     want = _vmap_rollout(plant, ctrl, gains, traj, (None, 0, None), cfg)
     _assert_same(got, want)
     short = bj.SolverConfig(solver="rk4", dt=1e-3, max_steps=100)
-    got = jax.tree.map(np.asarray, eqx.filter_jit(fl.batched_rollout)(plant, ctrl, gains, traj,
+    got = jax.tree.map(np.asarray, eqx.filter_jit(bj.batched_rollout)(plant, ctrl, gains, traj,
                                                                       solver=short))
     want = _vmap_rollout(plant, ctrl, gains, traj, (None, 0, None), short)
     assert np.all(want.failure & 16)
@@ -168,9 +185,8 @@ def test_generic_fallback_path_reference():
     plant = bj.ElasticPlant(P06, 0.0)
     ctrl = bj.make_controller("smc-bs", PARAMS)
     traj = bj.Path(lambda t: jnp.stack([-0.04 + 0.1 * t, 0.025 + 0.01 * t]), horizon=0.3)
-    assert not fl._fusable(plant, ctrl, traj)
     gains = _gain_set(ctrl, SHORT, 2)
-    got = eqx.filter_jit(fl.batched_rollout)(plant, ctrl, gains, traj, solver=FIXED)
+    got = eqx.filter_jit(bj.batched_rollout)(plant, ctrl, gains, traj, solver=FIXED)
     want = _vmap_rollout(plant, ctrl, gains, traj, (None, 0, None), FIXED)
     _assert_same(got, want)
 
@@ -180,7 +196,7 @@ def test_adaptive_solver_falls_back_to_vmap():
     ctrl = bj.make_controller("smc-bs", PARAMS)
     gains = _gain_set(ctrl, SHORT, 2)
     cfg = bj.SolverConfig()
-    got = eqx.filter_jit(fl.batched_rollout)(plant, ctrl, gains, SHORT, solver=cfg)
+    got = eqx.filter_jit(bj.batched_rollout)(plant, ctrl, gains, SHORT, solver=cfg)
     want = _vmap_rollout(plant, ctrl, gains, SHORT, (None, 0, None), cfg)
     _assert_same(got, want, rtol=1e-12)
 
@@ -198,7 +214,7 @@ def test_gradients_equal_diffrax_rollout_gradients():
 
     def fast(v):
         gb = jax.tree.map(lambda x: x[None], unflat(v))
-        r = fl.batched_rollout(plant, ctrl, gb, SHORT, solver=FIXED)
+        r = bj.batched_rollout(plant, ctrl, gb, SHORT, solver=FIXED)
         return jnp.sum(r.iae) + 1e-3 * jnp.sum(r.isv)
 
     def slow(v):
@@ -236,7 +252,7 @@ def _adjoint_problem(kind):
 
     def J(V, adjoint, dt=1e-3):
         gb = g.replace(**{k: V[:, 2 * i:2 * i + 2] for i, k in enumerate(g.KEYS)})
-        r = fl.batched_rollout(plant, ctrl, gb, traj, solver=bj.SolverConfig(solver="tsit5", dt=dt),
+        r = bj.batched_rollout(plant, ctrl, gb, traj, solver=bj.SolverConfig(solver="tsit5", dt=dt),
                                adjoint=adjoint)
         # ISV: a smooth integrand. The IAE's |e| has a kink at every zero crossing of e,
         # where the continuous adjoint's quadrature is first order (the discrete scheme's
@@ -294,13 +310,13 @@ def test_continuous_adjoint_jacobian_and_transpose_paths_agree(monkeypatch):
 
     def J(V, dm):
         gb = g.replace(**{k: V[:, 2 * i:2 * i + 2] for i, k in enumerate(g.KEYS)})
-        r = fl.batched_rollout(bj.ElasticPlant(P06, dm), ctrl, gb, SHORT,
+        r = bj.batched_rollout(bj.ElasticPlant(P06, dm), ctrl, gb, SHORT,
                                solver=bj.SolverConfig(solver="tsit5", dt=2e-3), adjoint="continuous")
         return jnp.sum(r.iae) + 1e-3 * jnp.sum(r.isv), r.failure
 
     grads, fns = {}, {}
     for limit in (0, 100):
-        monkeypatch.setattr(fl, "_JACOBIAN_MAX_BATCH", limit)
+        monkeypatch.setattr(adjoint_module, "_JACOBIAN_MAX_BATCH", limit)
         fns[limit] = jax.jit(jax.grad(J, argnums=(0, 1), has_aux=True))  # traced on first call
         grads[limit], fails = jax.tree.map(np.asarray, fns[limit](V, 0.05))
         assert list(fails != 0) == [False, False, True]
@@ -320,9 +336,9 @@ def test_float32_runs_and_stays_close():
     ctrl = bj.make_controller("smc-bs", PARAMS)
     gains = _gain_set(ctrl, SHORT, 2)
     cfg = bj.SolverConfig(solver="rk4", dt=1e-3)
-    r32 = jax.tree.map(np.asarray, eqx.filter_jit(fl.batched_rollout)(
+    r32 = jax.tree.map(np.asarray, eqx.filter_jit(bj.batched_rollout)(
         plant, ctrl, gains, SHORT, solver=cfg, dtype=jnp.float32))
-    r64 = jax.tree.map(np.asarray, eqx.filter_jit(fl.batched_rollout)(plant, ctrl, gains, SHORT,
+    r64 = jax.tree.map(np.asarray, eqx.filter_jit(bj.batched_rollout)(plant, ctrl, gains, SHORT,
                                                                       solver=cfg))
     assert np.all(r32.failure == 0)
     np.testing.assert_allclose(r32.isv, r64.isv, rtol=1e-3)
@@ -333,7 +349,7 @@ def test_batch_runner_pads_and_reuses_chunks():
     plant = bj.ElasticPlant(P06, 0.0)
     ctrl = bj.make_controller("smc-bs", PARAMS)
     gains = _gain_set(ctrl, SHORT, 5)
-    runner = fl.BatchRunner(ctrl, solver=FIXED, sizes=(1, 4))
+    runner = bj.BatchRunner(ctrl, solver=FIXED, sizes=(1, 4))
     assert runner.chunk_size(1) == 1 and runner.chunk_size(3) == 4 * len(runner.devices)
     out = runner(plant, gains, SHORT)  # 5 members: chunks of 4 (x devices), padded
     want = _vmap_rollout(plant, ctrl, gains, SHORT, (None, 0, None), FIXED)
@@ -348,8 +364,8 @@ def test_in_axes_are_checked():
     ctrl = bj.make_controller("smc-bs", PARAMS)
     g = ctrl.default_gains(10.0, SHORT.start)
     with pytest.raises(bj.ConfigError):
-        fl.batched_rollout(bj.RigidPlant(PARAMS), ctrl, g, SHORT, in_axes=(None, None, None),
+        bj.batched_rollout(bj.RigidPlant(PARAMS), ctrl, g, SHORT, in_axes=(None, None, None),
                            solver=FIXED)
     with pytest.raises(bj.ConfigError):
-        fl.batched_rollout(bj.RigidPlant(PARAMS), ctrl, g, SHORT, in_axes=(1, 0, None),
+        bj.batched_rollout(bj.RigidPlant(PARAMS), ctrl, g, SHORT, in_axes=(1, 0, None),
                            solver=FIXED)

@@ -1,0 +1,54 @@
+r"""The array convention of the numerical core: component first, batch anywhere after.
+
+Every model term, plant, controller, reference and criterion is written on *rows*: a
+vector quantity is a tuple of its components (``P = (x, y)``, ``q = (q_1, q_2)``, a plant
+state ``(q_a1, q_a2, x, y, ...)``), each component an array of any shape, the same for
+all of them or broadcastable. One code path then serves
+
+* one member under diffrax (every component a scalar; ``jax.vmap`` adds a batch), and
+* a whole batch in the fixed-step driver (every component a ``(B,)`` row of a state laid
+  out ``(n, B)``, the batch the contiguous axis, so every XLA kernel is a vectorised loop
+  over members).
+
+2x2 systems are solved in closed form on the components, never with ``linalg.solve``.
+The public functions of the library keep the user's layout (component *last*,
+``P.shape == (..., 2)``) and convert with :func:`pair` / :func:`unpair`.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def rows(a):
+    """The rows of ``a`` along its first axis, by ``lax.split``: its transpose in
+    reverse-mode AD is one concatenate, where indexing each row would transpose to a
+    zero-padded copy of the whole array per row (measured 23x against 9.5x a forward
+    rollout for the gradient, BENCHMARKS.md)."""
+    if a.shape[0] == 0:
+        return ()
+    return tuple(r.reshape(r.shape[1:]) for r in jax.lax.split(a, (1,) * a.shape[0], axis=0))
+
+
+def stack_rows(rs):
+    """The inverse of :func:`rows`: one array with the components along the first axis."""
+    return jnp.stack(jnp.broadcast_arrays(*rs))
+
+
+def pair(v):
+    """The two components of a user-layout array ``(..., 2)`` (or of a pair of rows)."""
+    if isinstance(v, tuple):
+        return v
+    v = jnp.asarray(v)
+    return v[..., 0], v[..., 1]
+
+
+def unpair(a, b):
+    """Two components as one user-layout array ``(..., 2)``."""
+    return jnp.stack(jnp.broadcast_arrays(a, b), -1)
+
+
+def each(fn, *pairs):
+    """``fn`` applied component by component: ``each(f, u, v) = (f(u[0], v[0]), f(u[1], v[1]))``."""
+    return tuple(fn(*parts) for parts in zip(*pairs))

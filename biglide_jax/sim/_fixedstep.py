@@ -1,0 +1,201 @@
+r"""The fixed-step batch driver: the closed loops of a whole batch, batch-last.
+
+:func:`batched_rollout` runs a batch of closed loops (any of plant, gains and trajectory
+batched along a leading axis, as with ``jax.vmap(rollout, in_axes=...)``) and returns the
+same :class:`~biglide_jax.Rollout` as that vmap would, for fixed-step solver settings
+(``SolverConfig(dt=...)``), continuous control and metrics only. It is pure: jit it,
+differentiate it in forward or reverse mode.
+
+It integrates the very field of :class:`~biglide_jax.sim.ClosedLoop` (the plant's,
+controller's and reference's row methods and the criteria), on a different layout:
+
+* **Batch-last.** The state of the whole batch is one ``(n, B)`` array, the batch the
+  minor (contiguous) axis; the field sees its rows (``(B,)`` each) and every XLA kernel
+  is a vectorised loop over members. Under ``vmap`` the state would be ``(B, n)`` and
+  every stacked derivative an interleaved, unvectorised store (twice slower on CPU,
+  BENCHMARKS.md).
+* **Constants once.** ``ClosedLoop.prepare`` runs once per rollout (the model's mass
+  numbers, reciprocals of widths and times), outside the step loop.
+* **No adaptive machinery.** A fixed-step explicit Runge-Kutta step (any tableau of
+  ``SolverConfig``) in ``lax.scan``: no error norm, no step-size control, no event
+  machinery; the failure check (workspace, stroke, non-finite) is done after each step
+  and a failed member is frozen from then on, as diffrax's terminating event would.
+
+Semantics are those of :func:`~biglide_jax.rollout` with the same ``SolverConfig``: the
+same steps, the same failure bits and times (``tests/test_fixedstep.py``).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._errors import ConfigError
+from .._failure import FLAG_SOLVER
+from .._rows import rows, stack_rows
+from ._adjoint import ADJOINTS, scan_steps
+from ._closedloop import ClosedLoop, Rollout, initial_state, rollout
+from ._solver import SolverConfig
+
+__all__ = ["ADJOINTS", "batch_size", "batched_rollout", "integrate", "normalise_axes",
+           "start_states"]
+
+
+def _rk_step(f, a, b, c, need, t, h, Z):
+    """One explicit Runge-Kutta step of ``dZ/dt = f(t, Z)`` with the tableau (a, b, c)."""
+    ks = []
+    for i in range(len(b)):
+        if not need[i]:
+            ks.append(None)
+            continue
+        zi = Z
+        for j in range(i):
+            if a[i - 1][j] != 0.0:
+                zi = zi + (h * a[i - 1][j]) * ks[j]
+        ks.append(f(t + c[i] * h, zi))
+    inc = None
+    for i in range(len(b)):
+        if b[i] != 0.0:
+            term = b[i] * ks[i]
+            inc = term if inc is None else inc + term
+    return Z + h * inc
+
+
+def batch_size(args, axes) -> int:
+    """The number of members of ``(plant, gains, trajectory)`` batched along ``axes``."""
+    for arg, ax in zip(args, axes):
+        if ax is not None:
+            leaves = [x for x in jax.tree.leaves(arg) if hasattr(x, "shape") and x.ndim > 0]
+            if leaves:
+                return leaves[0].shape[0]
+    raise ConfigError("batched_rollout needs at least one of plant, gains, trajectory batched "
+                      "(in_axes 0); for one rollout use rollout()")
+
+
+def normalise_axes(in_axes):
+    axes = (in_axes,) * 3 if in_axes is None or isinstance(in_axes, int) else tuple(in_axes)
+    if len(axes) != 3 or any(ax not in (None, 0) for ax in axes):
+        raise ConfigError(f"in_axes = {in_axes!r}: give 0 or None for each of (plant, gains, "
+                          "trajectory)")
+    return axes
+
+
+def batched_rollout(plant, controller, gains, trajectory, *, in_axes=(None, 0, None),
+                    start: str = "equilibrium", solver: SolverConfig = SolverConfig(dt=2e-3),
+                    dtype=None, adjoint: str = "checkpoint") -> Rollout:
+    """Closed loops of a batch, as ``jax.vmap(rollout, in_axes)`` but faster (module doc).
+
+    ``in_axes``: for each of ``(plant, gains, trajectory)``, 0 (stacked with a leading
+    batch axis, e.g. by :func:`~biglide_jax.stack`) or ``None`` (shared by every member);
+    the controller is always shared. ``solver`` must have a fixed step ``dt`` for the fast
+    path (the default, Tsit5 with 2 ms steps, meets 1e-3 on the criteria of smc-bs / T1;
+    halve ``dt`` to check another case); an adaptive one (``dt=None``) falls back to
+    ``jax.vmap(rollout)``. ``dtype`` ``jnp.float32`` integrates in single precision (the
+    equilibrium start is solved in the default precision first; twice as fast, but on
+    smc-bs / T1 IAE_y is then off by about 1 %: check it is accurate enough for the use).
+    ``adjoint`` is how reverse-mode AD runs the loop backwards
+    (:func:`~biglide_jax.sim._adjoint.scan_steps`): ``"checkpoint"`` (default: the exact
+    derivative of the discrete scheme, each step recomputed; forward mode works too),
+    ``"store"`` (every step's intermediates stored) or ``"continuous"`` (the continuous
+    adjoint, integrated backwards by RK4 on the same grid: the fastest measured gradient,
+    accurate to the order of the integration; reverse mode only).
+
+    Returns a :class:`~biglide_jax.Rollout` whose arrays have a leading batch axis.
+    """
+    axes = normalise_axes(in_axes)
+    if adjoint not in ADJOINTS:
+        raise ConfigError(f"unknown adjoint {adjoint!r}; allowed: {', '.join(ADJOINTS)}")
+    if solver.dt is None:
+        def one(pl, g, tr):
+            return rollout(pl, controller, g, tr, start=start, solver=solver)
+
+        return jax.vmap(one, in_axes=axes)(plant, gains, trajectory)
+    batch_size((plant, gains, trajectory), axes)  # refuses an unbatched call
+    x0, c0, flag0 = start_states(plant, controller, gains, trajectory, axes, start)
+    return integrate(plant, controller, gains, trajectory, x0, c0, flag0, solver, dtype, adjoint)
+
+
+def start_states(plant, controller, gains, trajectory, axes, start):
+    """The initial states of a batch (vmapped :func:`initial_state`): arrays [B, ...]."""
+    return jax.vmap(lambda pl, g, tr: initial_state(pl, controller, g, tr.start, start),
+                    in_axes=axes)(plant, gains, trajectory)
+
+
+def _step_segments(T, dt, n, n_run):
+    """diffrax's ConstantStepSize steps as ``(first, count, h)`` segments: a first step of
+    dt, then step ends at k T / n (n = ceil(T / dt)), the last one exactly at T; when dt
+    divides T all n steps are dt. Step sizes are Python constants: a traced step size
+    costs XLA 3x here (BENCHMARKS.md)."""
+    h_u = T / n
+    if n == 1:
+        return [(0, 1, T)]
+    if abs(h_u - dt) <= 1e-12 * dt:
+        return [(0, n_run, dt)]
+    return [(0, 1, dt), (1, 1, 2.0 * h_u - dt), (2, n_run - 2, h_u)]
+
+
+def integrate(plant, controller, gains, trajectory, x0, c0, flag0, solver, dtype,
+              adjoint="checkpoint"):
+    """The fixed-step integration of a batch from its initial states (batch-last inside)."""
+    B = x0.shape[0]
+    T = float(trajectory.horizon)
+    dt = float(solver.dt)
+    n = max(1, int(np.ceil(T / dt - 1e-9)))
+    n_run = min(n, int(solver.max_steps))
+    t_stop = T if n_run == n else (dt if n_run == 1 else n_run * (T / n))
+
+    n_x, n_c = x0.shape[-1], c0.shape[-1]
+    ftype = jnp.dtype(dtype) if dtype is not None else x0.dtype
+    # Built row by row (not as a transpose, whose column-major layout XLA would carry into
+    # the loop): the batch must be the minor axis of the loop state.
+    zero = jnp.zeros((B,), ftype)
+    Z0 = jnp.stack([x0[:, i].astype(ftype) for i in range(n_x)]
+                   + [c0[:, i].astype(ftype) for i in range(n_c)] + [zero] * 4)
+
+    def cast(tree):
+        return jax.tree.map(lambda v: v.astype(ftype) if jnp.issubdtype(jnp.result_type(v), jnp.floating)
+                            else v, tree)
+
+    loop = ClosedLoop(plant, controller, gains, trajectory)
+    # The field and the failure check take the constants explicitly (``coef``), so that
+    # the continuous adjoint can differentiate the field with respect to them.
+    coef = cast(loop.prepare())
+
+    def field(coef, t, Z):
+        z = rows(Z)
+        dx, dc, dcost = loop.field(coef, t, z[:n_x], z[n_x:n_x + n_c])
+        return stack_rows(dx + dc + dcost).astype(Z.dtype)
+
+    def flags_of(coef, Z):
+        return plant.flags(coef["plant"], rows(Z)[:n_x])
+
+    a, b, c, need = solver.tableau()
+
+    def advance(coef, carry, t, h):
+        Z, flags, t_end = carry
+        Z1 = _rk_step(lambda t_, Z_: field(coef, t_, Z_), a, b, c, need, t, h, Z)
+        alive = flags == 0
+        Z = jnp.where(alive[None, :], Z1, Z)
+        new = jnp.where(alive, flags_of(coef, Z1), flags)
+        t_end = jnp.where(alive & (new != 0), t + h, t_end)
+        return Z, new, t_end
+
+    carry = (Z0, jnp.zeros((B,), jnp.int32), jnp.full((B,), t_stop, ftype))
+    for first, count, h in _step_segments(T, dt, n, n_run):
+        count = min(count, n_run - first)
+        if count <= 0:
+            continue
+        if first == 1:  # the odd second step starts at dt
+            carry = advance(coef, carry, jnp.asarray(dt, ftype), h)
+        elif count == 1 and first == 0:
+            carry = advance(coef, carry, jnp.asarray(0.0, ftype), h)
+        else:
+            carry = scan_steps(advance, field, h, first, count, coef, carry, ftype, adjoint)
+    ZT, flags, t_end = carry
+    xT = jnp.stack([ZT[i] for i in range(n_x)], axis=-1).astype(x0.dtype)
+    cost = jnp.stack([ZT[n_x + n_c + i] for i in range(4)], axis=-1).astype(x0.dtype)
+    solver_flag = FLAG_SOLVER if n_run < n else 0
+    flags = flag0 | flags | flags_of(coef, ZT) | jnp.where(flags == 0, solver_flag, 0).astype(jnp.int32)
+    return Rollout(iae=cost[:, :2], isv=cost[:, 2:], failure=flags.astype(jnp.int32),
+                   t_end=t_end.astype(x0.dtype), state0=x0, final_state=xT)
