@@ -37,5 +37,6 @@ from .studies._simulate import PLANTS, SimResult, make_gains, make_plant, make_t
 from .studies._eval import GainTable, evaluate, parse_gain_table, read_table as read_gain_table
 from .studies._sweep import DEFAULT_CONFIG as SWEEP_DEFAULTS, load_config as load_sweep_config, run_sweep
 from .studies._reproduce import reproduce
-from .tuning._tune import TuneConfig, run_tune, tuned_gains_from_dir
+from .studies._tuned import tuned_gains_from_dir
+from .tuning import TuneConfig, run_tune
 from .sim._fastloop import ADJOINTS, BatchRunner, batched_rollout, cpu_xla_flags

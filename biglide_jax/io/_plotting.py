@@ -1,15 +1,22 @@
-"""Figures from simulation results (matplotlib, no display needed)."""
+"""Figures from simulation results (matplotlib, no display needed).
+
+Every figure is a :class:`matplotlib.figure.Figure` made without pyplot and written with
+``Figure.savefig`` (which renders through Agg for .png): no backend is chosen and no
+global figure registry is touched, so importing the package leaves a notebook's or a
+user's matplotlib backend as it was.
+"""
 
 from __future__ import annotations
 
-import matplotlib
-
-matplotlib.use("Agg")
-
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import numpy as np
+from matplotlib.figure import Figure
 
 COLORS = {"pid-joint": "C0", "pid-op": "C1", "ctc": "C2", "smc": "C3", "smc-bs": "C4"}
+
+
+def new_figure(figsize=(7, 4.5)) -> Figure:
+    """A figure outside pyplot: save it with ``fig.savefig(path)``; nothing to close."""
+    return Figure(figsize=figsize)
 
 
 def _style(name: str) -> dict:
@@ -29,7 +36,8 @@ def response_figure(series: dict, title: str, path):
 
     ``series`` maps a controller name to ``dict(ts, P, P_ref, force, failure)``.
     """
-    fig, axes = plt.subplots(2, 2, figsize=(11, 8))
+    fig = new_figure(figsize=(11, 8))
+    axes = fig.subplots(2, 2)
     ax_xy, ax_err, ax_f1, ax_f2 = axes.ravel()
     ref_drawn = False
     for name, s in series.items():
@@ -55,7 +63,6 @@ def response_figure(series: dict, title: str, path):
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def criteria_bars(rows: list[dict], dm: float, title: str, path):
@@ -66,7 +73,8 @@ def criteria_bars(rows: list[dict], dm: float, title: str, path):
     sel = [r for r in rows if abs(r["dm"] - dm) < 1e-12]
     ctrls = list(dict.fromkeys(r["controller"] for r in sel))
     trajs = list(dict.fromkeys(r["trajectory"] for r in sel))
-    fig, axes = plt.subplots(2, 2, figsize=(12, 7))
+    fig = new_figure(figsize=(12, 7))
+    axes = fig.subplots(2, 2)
     width = 0.8 / max(len(ctrls), 1)
     for ax, key, label in zip(axes.ravel(), ("iae_x", "iae_y", "isv_1", "isv_2"),
                               ("IAE x (m s)", "IAE y (m s)", "ISV 1 (N^2 s)", "ISV 2 (N^2 s)")):
@@ -94,14 +102,14 @@ def criteria_bars(rows: list[dict], dm: float, title: str, path):
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def capacity_figure(capacity: dict, dm_max: float, path):
     """Payload capacity (kg) per controller and plant: the largest dm tracked on T1-T4."""
     plants = list(capacity)
     ctrls = list(next(iter(capacity.values())))
-    fig, ax = plt.subplots(figsize=(9, 4.5))
+    fig = new_figure(figsize=(9, 4.5))
+    ax = fig.subplots()
     width = 0.8 / len(plants)
     for j, plant in enumerate(plants):
         vals = [capacity[plant][c] for c in ctrls]
@@ -119,7 +127,6 @@ def capacity_figure(capacity: dict, dm_max: float, path):
     ax.grid(alpha=0.3, axis="y")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def simulation_figure(res, title: str, path):

@@ -12,15 +12,19 @@ import math
 import pathlib
 import time
 
+import equinox as eqx
+import jax
+import jax.numpy as jnp
 import numpy as np
+import pandas as pd
 
+from .._errors import GainError
+from ..controllers import controller_class, make_controller
+from ..model._params import Params, paper_params
 from ..sim._batch import run_stacked
 from ..sim._closedloop import SolverConfig, failure_reason
-from ..controllers import controller_class, make_controller
-from .._errors import GainError
-from ..model._params import Params, paper_params
-from ._simulate import make_plant
 from ..trajectories._trajectories import paper_trajectory
+from ._simulate import make_plant
 
 AXES = ("x", "y")
 
@@ -43,9 +47,8 @@ def gain_columns(keys) -> list[str]:
     return [f"{k}_{a}" for k in keys for a in AXES]
 
 
-def read_table(path) -> "pandas.DataFrame":  # noqa: F821
-    import pandas as pd
-
+def read_table(path) -> pd.DataFrame:
+    """The gain table in ``path`` (.csv read as text, so every cell is validated alike, or .parquet)."""
     path = pathlib.Path(path)
     if not path.is_file():
         raise GainError(f"gains file {str(path)!r} does not exist")
@@ -128,9 +131,6 @@ def evaluate(controller: str, table: GainTable, *, trajectories=("T1", "T2", "T3
     Returns ``dict(rows=[...], seconds=..., marginal_rollouts_per_s=...)``; one row per
     (gain row, trajectory, dm) in that order, skipped rows marked ``skipped``.
     """
-    import jax
-    import jax.numpy as jnp
-
     params = paper_params() if params is None else params
     ctrl = make_controller(controller, params, sign)
     gtype = ctrl.gains_type
@@ -181,9 +181,6 @@ def evaluate(controller: str, table: GainTable, *, trajectories=("T1", "T2", "T3
 
 
 def _with_dm(plants, dms):
-    import equinox as eqx
-    import jax.numpy as jnp
-
     return eqx.tree_at(lambda p: p.dm, plants, jnp.asarray(dms))
 
 

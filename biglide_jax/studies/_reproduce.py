@@ -24,19 +24,21 @@ import time
 import numpy as np
 from tqdm.auto import tqdm
 
+from ..controllers import CONTROLLERS, DEFAULT_OMEGA, DEFAULT_SWITCHING_GAIN, make_controller, payload_demand
+from ..io._plotting import capacity_figure, criteria_bars, response_figure
+from ..model._params import Params, paper_params
+from ..plants._modes import calibrate_damping, modes
 from ..sim._batch import criteria_rows, run_batch
 from ..sim._closedloop import SolverConfig, linearised_eigenvalues
-from ..controllers import CONTROLLERS, DEFAULT_OMEGA, DEFAULT_SWITCHING_GAIN, make_controller, payload_demand
-from ..plants._modes import calibrate_damping, modes
-from ..model._params import Params, paper_params
-from ..io._plotting import capacity_figure, criteria_bars, response_figure
-from ._simulate import make_plant
 from ..trajectories._trajectories import PAPER_TRAJECTORIES, paper_trajectory
+from ._capacity import payload_capacity
+from ._simulate import make_plant
+from ._tuned import targets, tuned_gains_from_dir
 
 METRIC_COLUMNS = ["controller", "trajectory", "dm", "iae_x", "iae_y", "isv_1", "isv_2", "stable", "failure"]
 N_SAVE = 201
 ZETAS = (0.1, 0.3, 0.6)
-MEASUREMENTS = ("link", "motor")
+SENSITIVITY_MEASUREMENTS = ("link", "motor")  # the measurements of the sensitivity study
 
 
 def _with_zeta(params: Params, zeta: float) -> Params:
@@ -61,44 +63,6 @@ def study(params, kind, controllers, trajectories, dms, *, measurement="link", g
             series[(name, t, dm)] = dict(ts=out["ts"][i], P=out["P"][i], P_ref=out["P_ref"][i],
                                          force=out["force"][i], failure=row["failure"])
     return rows, series
-
-
-def payload_capacity(params, kind, name, *, dm_max, iters=6, measurement="link",
-                     omega=DEFAULT_OMEGA, progress=None, gains=None, sign="tanh",
-                     solver=SolverConfig(), counter=None):
-    """Per trajectory, the largest dm in [0, dm_max] tracked stably (-1: unstable at 0).
-
-    ``gains`` maps trajectory names to gain sets (default: pole placement at ``omega`` for
-    each of T1-T4, at its start pose); ``counter[0]``, if given, counts the rollouts.
-    Batched trisection: each round evaluates two interior points for all trajectories in
-    one batch, shrinking each bracket threefold. Assumes stability is monotone in the
-    payload, which the report's per-trajectory curves let one check.
-    """
-    ctrl = make_controller(name, params, sign)
-    if gains is None:
-        gains = {t: ctrl.default_gains(omega, paper_trajectory(t).start) for t in PAPER_TRAJECTORIES}
-    names = list(gains)
-    trajs = [paper_trajectory(t) for t in names]
-    g = [gains[t] for t in names]
-    n = len(names)
-
-    def stable(dms):
-        plants = [make_plant(params, kind, d, measurement=measurement) for d in dms]
-        out = run_batch(plants, ctrl, g + g, trajs + trajs, progress=progress, solver=solver)
-        if counter is not None:
-            counter[0] += 2 * n
-        return out["failure"] == 0
-
-    ends = stable([0.0] * n + [dm_max] * n)
-    lo, hi = np.zeros(n), np.full(n, dm_max)
-    for _ in range(iters):
-        a, b = lo + (hi - lo) / 3, lo + 2 * (hi - lo) / 3
-        ok = stable(list(a) + list(b))
-        ok_a, ok_b = ok[:n], ok[n:]
-        lo, hi = np.where(ok_b, b, np.where(ok_a, a, lo)), np.where(ok_b, hi, np.where(ok_a, b, a))
-    cap = np.where(ends[n:], dm_max, lo)
-    cap = np.where(ends[:n], cap, -1.0)
-    return dict(zip(names, cap.tolist()))
 
 
 def _write_csv(path, rows, columns):
@@ -193,8 +157,6 @@ TUNED_SUFFIX = "-tuned"
 def _load_tuned(tuned_dir) -> dict:
     """``{plant: {controller: (gains, source)}}`` from a tune directory (or a directory of
     them), preferring for each plant the tunes made on it (``tuned_gains_from_dir``)."""
-    from ..tuning._tune import tuned_gains_from_dir
-
     return {kind: tuned_gains_from_dir(tuned_dir, plant=kind, with_source=True)
             for kind in ("elastic", "rigid")}
 
@@ -228,7 +190,7 @@ def reproduce(out_dir="results/reproduce", params: Params | None = None, *, prog
     dm_max = float(params.dm_paper)
     per_ctrl = len(trajs) * len(dms)
     n_tuned = len(tuned["elastic"]) + len(tuned["rigid"])
-    n_runs = (len(ctrls) * per_ctrl * (2 + len(ZETAS) * len(MEASUREMENTS) - 1)
+    n_runs = (len(ctrls) * per_ctrl * (2 + len(ZETAS) * len(SENSITIVITY_MEASUREMENTS) - 1)
               + 2 * len(ctrls) * 8 * (1 + capacity_iters)
               + n_tuned * (per_ctrl + 8 * (1 + capacity_iters)))
     bar = tqdm(total=n_runs, desc="reproduce", unit="rollout", disable=not progress)
@@ -247,7 +209,7 @@ def reproduce(out_dir="results/reproduce", params: Params | None = None, *, prog
     sens_rows = []
     for zeta in ZETAS:
         pz = _with_zeta(params, zeta)
-        for meas in MEASUREMENTS:
+        for meas in SENSITIVITY_MEASUREMENTS:
             if meas == "link" and abs(zeta - float(params.zeta_t)) < 1e-15:
                 rows = rows_e
             else:
@@ -330,8 +292,6 @@ def _eigen_table(params):
 
 def _tuned_section(rows_by_plant: dict, cap: dict, tuned: dict) -> list[str]:
     """Report lines: each tuned controller against its pole-placement baseline, per plant."""
-    from ..tuning._tune import targets
-
     lines = [
         "## Tuned controllers (`--tuned`)",
         "",
@@ -438,7 +398,7 @@ def _report(params, rows_e, rows_r, sens_rows, cap, cap_traj, eig, claims, figur
         "|---|---|" + "---|" * len(CONTROLLERS),
     ]
     for zeta in ZETAS:
-        for meas in MEASUREMENTS:
+        for meas in SENSITIVITY_MEASUREMENTS:
             sel = [r for r in sens_rows if r["zeta"] == zeta and r["measurement"] == meas]
             counts = [sum(r["stable"] for r in sel if r["controller"] == c) for c in CONTROLLERS]
             lines.append(f"| {zeta:g} | {meas} | " + " | ".join(f"{n}/8" for n in counts) + " |")
@@ -455,7 +415,7 @@ def _report(params, rows_e, rows_r, sens_rows, cap, cap_traj, eig, claims, figur
         "|---|---|---|" + "---|" * 8,
     ]
     for zeta in ZETAS:
-        for meas in MEASUREMENTS:
+        for meas in SENSITIVITY_MEASUREMENTS:
             for c in CONTROLLERS:
                 sel = {(r["trajectory"], r["dm"]): r for r in sens_rows
                        if r["zeta"] == zeta and r["measurement"] == meas and r["controller"] == c}

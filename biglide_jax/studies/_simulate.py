@@ -1,7 +1,8 @@
 """Named, validated entry points: build plants, trajectories and gains, run one simulation.
 
 Everything here runs outside jit and raises the library's typed errors on bad input;
-the CLI is a thin layer over it.
+the CLI is a thin layer over it. The plant registries the layers above use (``PLANTS``,
+``make_plant``, ``FRICTIONS``, ``MEASUREMENTS``) are taken from here, one place.
 """
 
 from __future__ import annotations
@@ -11,14 +12,18 @@ from typing import Mapping
 
 import numpy as np
 
-from ..sim._batch import run_batch
-from ..sim._closedloop import FAILURE_TEXT, STARTS, SolverConfig, failure_reason
+from .._errors import ConfigError, ParameterError
 from ..controllers import DEFAULT_OMEGA, check_omega, make_controller
-from .._errors import ConfigError, GainError, ParameterError
 from ..model._kinematics import check_pose
 from ..model._params import Params, paper_params
 from ..plants import ElasticPlant, RigidPlant
+from ..plants._elastic import FRICTIONS, MEASUREMENTS
+from ..sim._batch import run_batch
+from ..sim._closedloop import FAILURE_TEXT, STARTS, SolverConfig, failure_reason
 from ..trajectories._trajectories import AbstractTrajectory, Quintic, check_reference, paper_trajectory
+
+__all__ = ["FRICTIONS", "MEASUREMENTS", "PLANTS", "SimResult", "check_payload", "make_gains", "make_plant",
+           "make_trajectory", "simulate"]
 
 PLANTS = ("elastic", "rigid")
 

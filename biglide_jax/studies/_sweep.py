@@ -22,11 +22,28 @@ import os
 import pathlib
 import time
 
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10: the same parser as the tomli package
+    import tomli as tomllib
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
 import numpy as np
+import pandas as pd
+from tqdm.auto import tqdm
 
 from .._errors import ConfigError
+from ..controllers import make_controller
 from ..io._json import jsonable as _jsonable
+from ..io._plotting import new_figure
 from ..model._params import PARAM_NAMES, Params, paper_params
+from ..plants import SensedPlant
+from ..sim._batch import run_stacked
+from ..sim._closedloop import failure_reason
+from ..trajectories._trajectories import PAPER_TRAJECTORIES, paper_trajectory
+from ._simulate import make_gains, make_plant
 
 DEFAULT_CONFIG = {
     "masses": 0.10,
@@ -74,8 +91,6 @@ def load_config(path=None, overrides: dict | None = None) -> dict:
             if path.suffix.lower() == ".json":
                 data = json.loads(path.read_text())
             elif path.suffix.lower() == ".toml":
-                import tomllib
-
                 data = tomllib.loads(path.read_text())
             else:
                 raise ConfigError(f"sweep config {str(path)!r}: unknown format; allowed: .toml, .json")
@@ -101,8 +116,6 @@ def load_config(path=None, overrides: dict | None = None) -> dict:
             raise ConfigError(f"sweep config: {k} = {cfg[k]!r} must be a number >= 0")
     if not isinstance(cfg["chunk"], int) or cfg["chunk"] < 1:
         raise ConfigError(f"sweep config: chunk = {cfg['chunk']!r} must be a positive integer")
-    from ..trajectories._trajectories import PAPER_TRAJECTORIES
-
     bad = [t for t in cfg["trajectories"] if t not in PAPER_TRAJECTORIES]
     if bad or not cfg["trajectories"]:
         raise ConfigError(f"sweep config: trajectories {bad or '[]'} invalid; allowed: T1, T2, T3, T4")
@@ -111,9 +124,6 @@ def load_config(path=None, overrides: dict | None = None) -> dict:
 
 def sample_parameters(params: Params, cfg: dict, seed: int, start: int, stop: int) -> dict:
     """The perturbed values of samples ``start..stop-1``: ``{name: array}`` (see module doc)."""
-    import jax
-    import jax.numpy as jnp
-
     base = jax.random.PRNGKey(seed)
     idx = jnp.arange(start, stop)
     u = np.asarray(jax.vmap(lambda i: jax.random.uniform(jax.random.fold_in(base, i), (len(MASS_NAMES) + 5,)))(idx))
@@ -160,19 +170,6 @@ def run_sweep(controller: str, out_dir, *, samples: int, seed: int = 0, gains: d
               config: dict | None = None, params: Params | None = None, progress: bool = True,
               sign: str = "tanh") -> dict:
     """Run (or resume) a sweep into ``out_dir``; returns the summary dict."""
-    import equinox as eqx
-    import jax
-    import jax.numpy as jnp
-    import pandas as pd
-    from tqdm.auto import tqdm
-
-    from ..sim._batch import run_stacked
-    from ..sim._closedloop import failure_reason
-    from ..controllers import make_controller
-    from ..plants import SensedPlant
-    from ._simulate import make_gains, make_plant
-    from ..trajectories._trajectories import paper_trajectory
-
     if not isinstance(samples, int) or samples < 1:
         raise ConfigError(f"--samples {samples!r} must be a positive integer")
     params = paper_params() if params is None else params
@@ -266,10 +263,9 @@ def summarize(results, cfg) -> dict:
 
 def figures(results, out):
     """Criteria distributions per trajectory, and a failure map over payload x stiffness."""
-    from ..io._plotting import plt
-
     trajs = sorted(results["trajectory"].unique())
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    fig = new_figure(figsize=(11, 4))
+    axes = fig.subplots(1, 2)
     for t in trajs:
         st = results[(results["trajectory"] == t) & results["stable"]]
         for ax, vals in zip(axes, (st["iae_x"] + st["iae_y"], st["isv_1"] + st["isv_2"])):
@@ -286,9 +282,9 @@ def figures(results, out):
         ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(out / "criteria.png", dpi=110)
-    plt.close(fig)
 
-    fig, ax = plt.subplots(figsize=(6.5, 5))
+    fig = new_figure(figsize=(6.5, 5))
+    ax = fig.subplots()
     per_sample = results.groupby("sample").agg(dm=("dm", "first"), k_t=("k_t", "first"),
                                                failed=("stable", lambda s: 1 - s.mean()))
     h = ax.hexbin(per_sample["dm"], per_sample["k_t"], C=per_sample["failed"], gridsize=20,
@@ -297,7 +293,6 @@ def figures(results, out):
     ax.set(xlabel="payload dm (kg)", ylabel="joint stiffness k_t (N/m)", title="failure map")
     fig.tight_layout()
     fig.savefig(out / "failure_map.png", dpi=110)
-    plt.close(fig)
 
 
 def config_digest(cfg: dict) -> str:

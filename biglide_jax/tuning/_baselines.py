@@ -1,7 +1,7 @@
 """Black-box baselines for ``biglide tune``: CMA-ES (the ``cma`` package) and random search.
 
-(The scripts in ``tuning/`` use these through ``tuning/baselines.py``; ``biglide tune``
-runs one seed of each at its own budget for the report.)
+(The scripts in ``tuning/`` use these as ``biglide_jax.tuning.cma_es`` etc.; ``biglide
+tune`` runs one seed of each at its own budget for the report.)
 
 Both optimise the *same* objective as the gradient tuner (``Problem.objective``: IAE and
 ISV over the scenario set, normalised by the pole-placement baseline, failure penalty)
@@ -18,9 +18,17 @@ its mean, random search as its first sample.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
+
+try:
+    import cma
+except ImportError:  # optional at run time: without it biglide tune reports CMA-ES as n/a
+    cma = None
+
+from ._optimise import optimise
 
 RANDOM_BOX = 5.0  # raw parameters drawn uniformly in [-5, 5]: sigmoid(5) = 0.993 covers the set
 CMA_SIGMA0 = 2.0  # initial CMA-ES step in raw units: a fifth of the random-search box
@@ -33,8 +41,8 @@ def _trace_append(trace, rollouts, value, best):
 def cma_es(problem, budget: int, *, sigma0: float = CMA_SIGMA0, seed: int = 0, popsize: int | None = None,
            progress=None) -> dict:
     """CMA-ES on the raw parameters, ``budget`` rollouts (``budget // n`` evaluations)."""
-    import cma
-
+    if cma is None:
+        raise ImportError("CMA-ES needs the cma package (pip install cma)")
     obj, eps = problem.objective, problem.final_eps
     n = obj.n
     evals = max(budget // n, 1)
@@ -90,16 +98,12 @@ def random_search(problem, budget: int, *, seed: int = 0, box: float = RANDOM_BO
 
 def gradient(problem, budget: int, progress: bool = False) -> dict:
     """The gradient tuner (``biglide tune``'s optimiser) with ``budget // n`` steps."""
-    import dataclasses
-
-    from . import _tune as tu
-
     n = problem.objective.n
     steps = max(budget // n, 1)
     cfg = dataclasses.replace(problem.config, steps=steps)
     prob = dataclasses.replace(problem, config=cfg)
     t0 = time.perf_counter()
-    state = tu.optimise(prob, out_dir=None, progress=progress, measure=False)
+    state = optimise(prob, out_dir=None, progress=progress, measure=False)
     trace, best = [], np.inf
     for k, row in enumerate(state["history"]):
         best = min(best, row["objective"])

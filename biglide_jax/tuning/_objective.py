@@ -62,7 +62,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..sim._batch import criteria_rows, run_batch, stack
-from ..sim._closedloop import SolverConfig, failure_reason, rollout
+from ..sim._closedloop import SolverConfig, rollout
 from ..controllers import DEFAULT_OMEGA, make_controller
 from .._errors import ConfigError
 from ..model._kinematics import FLAG_HIGH, FLAG_LOW, FLAG_STROKE

@@ -1,0 +1,82 @@
+"""``biglide eval``: a table of gain sets over trajectories x payloads, in batched calls."""
+
+from __future__ import annotations
+
+import pathlib
+import sys
+
+import pandas as pd
+from tqdm.auto import tqdm
+
+from .._errors import ConfigError
+from ..studies._eval import evaluate, parse_gain_table, read_table
+from ..studies._simulate import check_payload
+from ..trajectories._trajectories import paper_trajectory
+from ._args import add_controller_option, add_plant_options, add_progress_option, add_sign_option, load_params_arg
+
+TABLE_FORMATS = (".csv", ".parquet")
+
+
+def add_parser(sub, parents):
+    sp = sub.add_parser(
+        "eval", parents=parents, help="evaluate a table of gain sets over trajectories x payloads",
+        description="Evaluate every row of a gain table (CSV or Parquet; one column per gain key, "
+                    "'k' for both axes or 'k_x', 'k_y' per axis) on every trajectory and payload in "
+                    "batched, chunked, vmapped calls. The whole file is validated first.",
+        epilog="example: biglide eval --controller smc-bs --gains gains.csv --out results.csv",
+    )
+    add_controller_option(sp, default=None)
+    sp.add_argument("--gains", required=True, metavar="FILE", help="gain table, .csv or .parquet")
+    sp.add_argument("--trajectories", default="T1,T2,T3,T4", help="comma list (default T1,T2,T3,T4)")
+    sp.add_argument("--dm", default="0,0.816", help="comma list of payloads in kg (default 0,0.816)")
+    add_plant_options(sp, friction=False)
+    add_sign_option(sp)
+    sp.add_argument("--lanes", type=int, default=64,
+                    help="rollouts per device per vmapped call (default 64; results are identical for "
+                         "any number of devices at the same --lanes)")
+    sp.add_argument("--skip-invalid", action="store_true", help="evaluate the valid rows, mark the others")
+    add_progress_option(sp)
+    sp.add_argument("--out", required=True, metavar="FILE", help="results, .csv or .parquet")
+    sp.set_defaults(func=cmd_eval)
+    return sp
+
+
+def _check_out(path) -> pathlib.Path:
+    path = pathlib.Path(path)
+    if path.suffix.lower() not in TABLE_FORMATS:
+        raise ConfigError(f"--out {str(path)!r}: unknown format {path.suffix!r}; allowed: {', '.join(TABLE_FORMATS)}")
+    return path
+
+
+def write_table(rows, path):
+    """Result rows as .csv or .parquet, by the suffix of ``path``."""
+    path = _check_out(path)
+    frame = pd.DataFrame(rows)
+    if path.suffix.lower() == ".parquet":
+        frame.to_parquet(path, index=False)
+    else:
+        frame.to_csv(path, index=False)
+
+
+def cmd_eval(args) -> int:
+    p = load_params_arg(args)
+    _check_out(args.out)  # before the rollouts: a bad suffix would otherwise fail after them
+    table = parse_gain_table(read_table(args.gains), args.controller, skip_invalid=args.skip_invalid,
+                             source=f"gains file {args.gains!r}")
+    for msg in table.problems.values():
+        print(f"skipped: {msg}", file=sys.stderr)
+    trajs = [t.strip().upper() for t in args.trajectories.split(",") if t.strip()]
+    for t in trajs:
+        paper_trajectory(t)
+    dms = [check_payload(v) for v in args.dm.split(",")]
+    n = int(table.valid.sum()) * len(trajs) * len(dms)
+    bar = tqdm(total=n, desc=f"eval {args.controller}", unit="rollout", disable=args.no_progress)
+    res = evaluate(args.controller, table, trajectories=trajs, dms=dms, params=p, plant=args.plant,
+                   measurement=args.measure, sign=args.sign, lanes=args.lanes, progress=bar)
+    bar.close()
+    write_table(res["rows"], args.out)
+    stable = sum(r["stable"] for r in res["rows"])
+    print(f"wrote {len(res['rows'])} rows to {args.out} ({res['rollouts']} rollouts, {stable} stable, "
+          f"{int((~table.valid).sum())} gain rows skipped) in {res['seconds']:.1f} s; "
+          f"marginal throughput {res['marginal_rollouts_per_s']:.0f} rollouts/s")
+    return 0

@@ -1,0 +1,38 @@
+"""``biglide reproduce``: the paper's comparison with figures and a report."""
+
+from __future__ import annotations
+
+from ..studies._reproduce import reproduce
+from ._args import add_json_option, add_progress_option, json_line, load_params_arg
+
+
+def add_parser(sub, parents):
+    sp = sub.add_parser(
+        "reproduce", parents=parents, help="the paper's comparison, with figures and a report",
+        description="Run the paper's study (5 controllers x T1-T4 x dm in {0, 0.816}) on the elastic "
+                    "and rigid plants, a damping/measurement sensitivity study and the payload "
+                    "capacity; write metrics.csv, figures and report.md.",
+    )
+    sp.add_argument("--out", default="results/reproduce", metavar="DIR", help="default results/reproduce")
+    sp.add_argument("--capacity-iters", type=int, default=6, metavar="N",
+                    help="trisection rounds of the payload-capacity search (default 6)")
+    sp.add_argument("--tuned", metavar="DIR", default=None,
+                    help="add tuned controllers to the comparison (as NAME-tuned): a directory "
+                         "written by `biglide tune`, or a directory of them (e.g. results/tune); "
+                         "for each plant the tunes made on that plant are preferred")
+    add_progress_option(sp)
+    add_json_option(sp, "last stdout line: a JSON summary")
+    sp.set_defaults(func=cmd_reproduce)
+    return sp
+
+
+def cmd_reproduce(args) -> int:
+    summary = reproduce(args.out, load_params_arg(args), progress=not args.no_progress,
+                        capacity_iters=args.capacity_iters, tuned=args.tuned)
+    print(f"wrote {summary['out']}/metrics.csv, metrics_rigid.csv, sensitivity.csv, capacity.csv, "
+          f"{summary['figures']} figures and report.md in {summary['seconds']} s")
+    print(f"stable runs: elastic {summary['stable_elastic']}/{summary['runs_per_plant']}, "
+          f"rigid {summary['stable_rigid']}/{summary['runs_per_plant']}")
+    if args.json:
+        print(json_line(summary))
+    return 0

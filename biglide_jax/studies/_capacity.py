@@ -1,0 +1,49 @@
+"""Payload capacity: the largest payload a controller tracks stably, by batched trisection."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..controllers import DEFAULT_OMEGA, make_controller
+from ..sim._batch import run_batch
+from ..sim._closedloop import SolverConfig
+from ..trajectories._trajectories import PAPER_TRAJECTORIES, paper_trajectory
+from ._simulate import make_plant
+
+
+def payload_capacity(params, kind, name, *, dm_max, iters=6, measurement="link",
+                     omega=DEFAULT_OMEGA, progress=None, gains=None, sign="tanh",
+                     solver=SolverConfig(), counter=None):
+    """Per trajectory, the largest dm in [0, dm_max] tracked stably (-1: unstable at 0).
+
+    ``gains`` maps trajectory names to gain sets (default: pole placement at ``omega`` for
+    each of T1-T4, at its start pose); ``counter[0]``, if given, counts the rollouts.
+    Batched trisection: each round evaluates two interior points for all trajectories in
+    one batch, shrinking each bracket threefold. Assumes stability is monotone in the
+    payload, which the report's per-trajectory curves let one check.
+    """
+    ctrl = make_controller(name, params, sign)
+    if gains is None:
+        gains = {t: ctrl.default_gains(omega, paper_trajectory(t).start) for t in PAPER_TRAJECTORIES}
+    names = list(gains)
+    trajs = [paper_trajectory(t) for t in names]
+    g = [gains[t] for t in names]
+    n = len(names)
+
+    def stable(dms):
+        plants = [make_plant(params, kind, d, measurement=measurement) for d in dms]
+        out = run_batch(plants, ctrl, g + g, trajs + trajs, progress=progress, solver=solver)
+        if counter is not None:
+            counter[0] += 2 * n
+        return out["failure"] == 0
+
+    ends = stable([0.0] * n + [dm_max] * n)
+    lo, hi = np.zeros(n), np.full(n, dm_max)
+    for _ in range(iters):
+        a, b = lo + (hi - lo) / 3, lo + 2 * (hi - lo) / 3
+        ok = stable(list(a) + list(b))
+        ok_a, ok_b = ok[:n], ok[n:]
+        lo, hi = np.where(ok_b, b, np.where(ok_a, a, lo)), np.where(ok_b, hi, np.where(ok_a, b, a))
+    cap = np.where(ends[n:], dm_max, lo)
+    cap = np.where(ends[:n], cap, -1.0)
+    return dict(zip(names, cap.tolist()))

@@ -1,0 +1,214 @@
+"""The options of a tune and the problem they define: objective, parameterisation, start point.
+
+:class:`TuneConfig` holds every option of ``biglide tune`` (the flags map one to one);
+:func:`build_problem` turns it into a :class:`Problem`: the objective of
+:mod:`._objective` over the scenario set, the pole-constrained parameterisation of
+:mod:`._param`, and the pole-placement start point; :func:`make_optimizer` the optax
+optimiser and learning-rate schedule.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from .._errors import ConfigError
+from ..controllers import CONTROLLERS, DEFAULT_OMEGA, make_controller
+from ..controllers._smc import DEFAULT_EPS
+from ..model._params import paper_params
+from ..studies._simulate import PLANTS
+from ..trajectories._trajectories import paper_trajectory
+from ._objective import (
+    AGGREGATIONS, DEFAULT_CVAR_ALPHA, DEFAULT_FAIL_PENALTY, DEFAULT_IAE_WEIGHT,
+    DEFAULT_SURVIVAL_WEIGHT, DEFAULT_TEMPERATURE, NORMALISATIONS, Objective, Scenario,
+    parse_scenarios,
+)
+from ._param import DEFAULT_EPS_FLOOR, DEFAULT_SWITCHING_MAX, FAMILIES, Parameterisation
+
+DEFAULT_STEPS = 200
+DEFAULT_LR = 0.3
+DEFAULT_CHECKPOINT_EVERY = 10
+# Adam's second-moment decay. Near a bound of the sigmoid parameterisation the gradient
+# decays exponentially; with the usual 0.999 Adam remembers the larger past gradients for
+# ~1000 steps and its steps shrink with them, so a bound (the rigid plant's optimum has
+# gamma -> gamma_max) is approached slowly. 0.9 keeps the steps near the learning rate:
+# on the rigid plant 0.3770 after 200 steps against 0.3847 with 0.99 (see tuning/README.md).
+DEFAULT_B2 = 0.9
+OPTIMIZERS = ("adam", "adamw", "adabelief", "sgd")
+SCHEDULES = ("cosine", "constant", "exponential")
+GRAD_MODES = ("auto", "forward", "reverse")
+EXACT_DT = 1e-4  # s: fixed RK4 step of the exact-sign evaluation (adaptive steps stall on sign(S))
+
+
+@dataclasses.dataclass(frozen=True)
+class TuneConfig:
+    """Every option of a tune (the CLI flags map one to one). See ``biglide tune --help``."""
+
+    controller: str = "smc-bs"
+    plant: str = "elastic"
+    measurement: str = "link"
+    friction: str = "smooth"
+    scenarios: tuple = ()  # () -> T1-T4 x {0, dm_paper}
+    objective: str = "mean"
+    iae_weight: float = DEFAULT_IAE_WEIGHT
+    cvar_alpha: float = DEFAULT_CVAR_ALPHA
+    temperature: float = DEFAULT_TEMPERATURE
+    fail_penalty: float = DEFAULT_FAIL_PENALTY
+    survival_weight: float = DEFAULT_SURVIVAL_WEIGHT
+    normalise: str = "total"
+    omega: float = DEFAULT_OMEGA  # the pole-placement baseline's bandwidth
+    omega_max: float | None = None  # pole bound R; None -> omega_r / 2
+    strict: bool = False
+    tune_eps: bool = False
+    eps: float = DEFAULT_EPS
+    eps_floor: float = DEFAULT_EPS_FLOOR
+    eps_final: float | None = None  # annealing of the fixed eps, geometric
+    switching_max: float = DEFAULT_SWITCHING_MAX
+    steps: int = DEFAULT_STEPS
+    lr: float = DEFAULT_LR
+    optimizer: str = "adam"
+    b2: float = DEFAULT_B2  # second-moment decay of adam / adamw / adabelief
+    schedule: str = "cosine"
+    grad_mode: str = "auto"
+    checkpoint_every: int = DEFAULT_CHECKPOINT_EVERY
+    capacity_iters: int = 6
+    exact_eval: bool = True
+    compare: bool = True  # CMA-ES and random search (one seed each) at the tuner's budget
+
+    def check(self):
+        for value, what, allowed in (
+                (self.controller, "controller", CONTROLLERS), (self.plant, "plant", PLANTS),
+                (self.objective, "objective", AGGREGATIONS), (self.normalise, "normalisation", NORMALISATIONS),
+                (self.optimizer, "optimizer", OPTIMIZERS), (self.schedule, "schedule", SCHEDULES),
+                (self.grad_mode, "gradient mode", GRAD_MODES)):
+            if value not in allowed:
+                raise ConfigError(f"unknown {what} {value!r}; allowed: {', '.join(allowed)}")
+        if self.controller not in FAMILIES:
+            raise ConfigError(f"controller {self.controller!r} has no tuning parameterisation")
+        if not (isinstance(self.steps, int) and self.steps >= 0):
+            raise ConfigError(f"steps = {self.steps!r} must be an integer >= 0")
+        if not (isinstance(self.checkpoint_every, int) and self.checkpoint_every >= 1):
+            raise ConfigError(f"checkpoint interval {self.checkpoint_every!r} must be an integer >= 1")
+        if not (0.0 < self.b2 < 1.0):
+            raise ConfigError(f"b2 = {self.b2} must be in (0, 1)")
+        if not (math.isfinite(self.lr) and self.lr > 0):
+            raise ConfigError(f"learning rate {self.lr} must be finite and > 0")
+        if not (math.isfinite(self.eps) and self.eps > 0):
+            raise ConfigError(f"eps = {self.eps} m/s must be finite and > 0")
+        if self.eps_final is not None:
+            if self.tune_eps:
+                raise ConfigError("eps annealing applies to a fixed eps: drop --tune-eps or --eps-anneal")
+            if not (math.isfinite(self.eps_final) and self.eps_final >= self.eps_floor):
+                raise ConfigError(f"annealed eps {self.eps_final} m/s must be >= the floor "
+                                  f"{self.eps_floor} m/s")
+        if self.tune_eps and self.eps < self.eps_floor:
+            raise ConfigError(f"starting eps {self.eps} m/s is below the floor {self.eps_floor} m/s")
+        if not (math.isfinite(self.switching_max) and self.switching_max > 0):
+            raise ConfigError(f"switching-gain bound {self.switching_max} must be finite and > 0")
+        if self.omega_max is not None and not (math.isfinite(self.omega_max) and self.omega_max > 1):
+            raise ConfigError(f"pole bound {self.omega_max} rad/s must be finite and > 1")
+        if self.capacity_iters < 0:
+            raise ConfigError("capacity iterations must be >= 0")
+        return self
+
+    def as_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["scenarios"] = [list(s) if not isinstance(s, Scenario) else [s.trajectory, s.dm]
+                          for s in self.scenarios]
+        return d
+
+    def key(self) -> str:
+        """A hash of the options that change the optimisation path (checkpoint identity)."""
+        d = self.as_dict()
+        for k in ("capacity_iters", "exact_eval", "checkpoint_every", "compare"):
+            d.pop(k)
+        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+
+
+
+@dataclasses.dataclass
+class Problem:
+    """What a tuner needs: the objective, the parameterisation, the start point."""
+
+    config: TuneConfig
+    params: object
+    scenarios: tuple
+    param: Parameterisation
+    objective: Objective
+    raw0: np.ndarray
+    radius: float
+
+    def eps_at(self, step: int):
+        """The fixed tanh width at ``step`` (annealed geometrically when asked)."""
+        c = self.config
+        if c.tune_eps or not self.param.has_switching:
+            return None
+        if c.eps_final is None:
+            return float(c.eps)
+        if c.steps <= 1:
+            return float(c.eps_final)
+        frac = min(step, c.steps - 1) / (c.steps - 1)
+        return float(c.eps * (c.eps_final / c.eps) ** frac)
+
+    @property
+    def final_eps(self):
+        return self.eps_at(max(self.config.steps - 1, 0))
+
+    def gains(self, raw, step=None):
+        eps = self.final_eps if step is None else self.eps_at(step)
+        return self.param.gains(jnp.asarray(raw), eps)
+
+
+def build_problem(config: TuneConfig, params=None, *, references=None) -> Problem:
+    """Parameterisation, objective (with its baseline references) and start point."""
+    config.check()
+    params = paper_params() if params is None else params
+    scen = parse_scenarios(None, params) if not config.scenarios else tuple(
+        s if isinstance(s, Scenario) else Scenario(str(s[0]), float(s[1])) for s in config.scenarios)
+    radius = 0.5 * float(params.omega_r) if config.omega_max is None else float(config.omega_max)
+    ctrl = make_controller(config.controller, params, "tanh")
+    poses = tuple(sorted({tuple(np.asarray(paper_trajectory(s.trajectory).start).tolist()) for s in scen}))
+    param = Parameterisation(config.controller, ctrl, radius, strict=config.strict,
+                             tune_eps=config.tune_eps, eps_floor=config.eps_floor,
+                             switching_max=config.switching_max, poses=poses)
+    obj = Objective(config.controller, params, config.plant, scen, param,
+                    measurement=config.measurement, friction=config.friction,
+                    iae_weight=config.iae_weight, aggregation=config.objective,
+                    temperature=config.temperature, cvar_alpha=config.cvar_alpha,
+                    fail_penalty=config.fail_penalty, survival_weight=config.survival_weight,
+                    normalise=config.normalise, omega=config.omega, references=references)
+    # Start at pole placement (for PID: a triple pole at each axis' lightest effective mass,
+    # the parameterisation's reference; retracted if infeasible at another pose); eps as set.
+    if config.controller.startswith("pid"):
+        g0 = param.gains(jnp.asarray(param.raw_from_gains(param.start_gains(config.omega))))
+    else:
+        g0 = ctrl.default_gains(config.omega, jnp.asarray(poses[0]))
+    if param.has_switching:
+        g0 = g0.replace(eps=jnp.full(2, float(config.eps)))
+    radius_ok = param.feasible(g0, strict=False)
+    if not radius_ok:
+        raise ConfigError(f"the pole-placement start (omega = {config.omega:g} rad/s) is outside the "
+                          f"pole bound {radius:g} rad/s; lower --omega")
+    raw0 = param.raw_from_gains(g0)
+    return Problem(config, params, scen, param, obj, raw0, radius)
+
+
+def make_optimizer(config: TuneConfig):
+    n = max(config.steps, 1)
+    if config.schedule == "cosine":
+        lr = optax.cosine_decay_schedule(config.lr, n, alpha=0.1)
+    elif config.schedule == "exponential":
+        lr = optax.exponential_decay(config.lr, n, 0.1)
+    else:
+        lr = optax.constant_schedule(config.lr)
+    b2 = config.b2
+    opt = {"adam": lambda s: optax.adam(s, b2=b2), "adamw": lambda s: optax.adamw(s, b2=b2),
+           "adabelief": lambda s: optax.adabelief(s, b2=b2),
+           "sgd": lambda s: optax.sgd(s, momentum=0.9)}[config.optimizer](lr)
+    return opt, lr

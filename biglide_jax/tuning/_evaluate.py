@@ -1,0 +1,135 @@
+"""The tuned gains against the baseline, evaluated apart from the objective: criteria per
+scenario through ``biglide eval``'s code (tanh and exact sign), payload capacities, the
+targets; and CMA-ES and random search at the tuner's rollout budget.
+"""
+
+from __future__ import annotations
+
+import csv
+import pathlib
+import time
+
+import numpy as np
+
+from ..sim._closedloop import SolverConfig
+from ..studies._capacity import payload_capacity
+from ..studies._eval import evaluate, parse_gain_table, read_table
+from ..studies._tuned import targets
+from ..trajectories._trajectories import paper_trajectory
+from . import _baselines as bb
+from ._config import EXACT_DT, Problem
+
+
+def write_gain_table(path, rows: dict):
+    """A ``biglide eval`` gain table: one row per named gain set, columns ``k_x``, ``k_y``, ..."""
+    names = list(rows)
+    keys = list(next(iter(rows.values())).keys())
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["gain_id"] + [f"{k}_{a}" for k in keys for a in "xy"])
+        for i, name in enumerate(names):
+            w.writerow([i] + [repr(float(rows[name][k][j])) for k in keys for j in range(2)])
+    return names
+
+
+def _eval_rows(problem: Problem, table_path, names, *, sign="tanh", solver=SolverConfig()):
+    """Criteria rows per gain set and scenario through ``biglide eval``'s ``evaluate``."""
+    cfg = problem.config
+    table = parse_gain_table(read_table(table_path), cfg.controller, source=str(table_path))
+    trajs = sorted({s.trajectory for s in problem.scenarios})
+    dms = sorted({s.dm for s in problem.scenarios})
+    res = evaluate(cfg.controller, table, trajectories=trajs, dms=dms, params=problem.params,
+                   plant=cfg.plant, measurement=cfg.measurement, sign=sign, solver=solver)
+    by = {(r["gain_id"], r["trajectory"], r["dm"]): r for r in res["rows"]}
+    out = {}
+    for i, name in enumerate(names):
+        out[name] = [dict(by[(i, s.trajectory, float(s.dm))], t_end=float("nan")) for s in problem.scenarios]
+    return out, res["rollouts"]
+
+
+def evaluate_result(problem: Problem, gains, out_dir, *, counter, log=None) -> dict:
+    """Baseline against tuned per scenario, evaluated independently of the objective by
+    ``biglide eval``'s code on ``DIR/gains.csv``: tanh (as tuned) and exact sign; capacities.
+
+    A PID baseline follows each start pose's effective mass (one gain set per trajectory),
+    which a gain table cannot express: it is evaluated with ``run_batch`` instead.
+    """
+    cfg, obj, params = problem.config, problem.objective, problem.params
+    out = pathlib.Path(out_dir)
+    ev = {}
+    t0 = time.perf_counter()
+    pid = cfg.controller.startswith("pid")
+    rows = {"tuned": gains.as_dict()}
+    if not pid:
+        rows = {"baseline": obj.baseline_gains[0].as_dict(), **rows}
+    names = write_gain_table(out / "gains.csv", rows)
+    signs = ["tanh"] + (["exact"] if cfg.exact_eval and problem.param.has_switching else [])
+    for sign in signs:
+        sol = SolverConfig() if sign == "tanh" else SolverConfig(
+            solver="rk4", dt=EXACT_DT, max_steps=int(round(obj.horizon / EXACT_DT)) + 10)
+        if sign == "exact" and log:
+            log(f"exact-sign evaluation (fixed RK4 step {EXACT_DT:g} s)")
+        res, n = _eval_rows(problem, out / "gains.csv", names, sign=sign, solver=sol)
+        counter[0] += n
+        if pid:
+            res["baseline"] = obj.evaluate(obj.baseline_gains, sign=sign, solver=sol)
+        ev[sign] = dict(baseline=res["baseline"], tuned=res["tuned"])
+    ev["eval_s"] = time.perf_counter() - t0
+    base_rows, tuned_rows = ev["tanh"]["baseline"], ev["tanh"]["tuned"]
+    # Payload capacity (the study of `biglide reproduce`), on the trajectories of the set.
+    cap = {}
+    if cfg.capacity_iters > 0:
+        t0 = time.perf_counter()
+        names = sorted({s.trajectory for s in problem.scenarios})
+        ctrl = obj.ctrl
+        base = {t: ctrl.default_gains(cfg.omega, paper_trajectory(t).start) for t in names}
+        tuned = {t: gains for t in names}
+        dm_max = float(params.dm_paper)
+        for label, g in (("baseline", base), ("tuned", tuned)):
+            per = payload_capacity(params, cfg.plant, cfg.controller, gains=g, dm_max=dm_max,
+                                         iters=cfg.capacity_iters, measurement=cfg.measurement,
+                                         counter=counter)
+            cap[label] = dict(per_trajectory=per, capacity=min(per.values()))
+        cap["dm_max"] = dm_max
+        # beyond the study's range, for information: up to three times the paper's payload
+        ext = {}
+        for label, g in (("baseline", base), ("tuned", tuned)):
+            per = payload_capacity(params, cfg.plant, cfg.controller, gains=g, dm_max=3 * dm_max,
+                                         iters=cfg.capacity_iters, measurement=cfg.measurement,
+                                         counter=counter)
+            ext[label] = dict(per_trajectory=per, capacity=min(per.values()))
+        cap["extended"] = dict(dm_max=3 * dm_max, **ext)
+        cap["seconds"] = time.perf_counter() - t0
+    ev["capacity"] = cap
+    ev["targets"] = targets(base_rows, tuned_rows, cap.get("baseline", {}).get("capacity"),
+                            cap.get("tuned", {}).get("capacity"))
+    return ev
+
+
+
+def compare_blackbox(problem: Problem, history, budget: int, *, seed: int = 0, log=None) -> dict:
+    """CMA-ES and random search on the same objective, constraint and rollout budget."""
+    n = problem.objective.n
+    out = dict(budget=int(budget), seed=seed)
+    best, trace = np.inf, []
+    for k, row in enumerate(history[: max(budget // n, 1)]):
+        best = min(best, row["objective"])
+        trace.append(dict(rollouts=(k + 1) * n, objective=row["objective"], best=best))
+    out["gradient"] = dict(best=float(best), trace=trace)
+    t0 = time.perf_counter()
+    if bb.cma is not None:
+        if log:
+            log(f"CMA-ES at the same budget ({budget} rollouts)")
+        r = bb.cma_es(problem, budget, seed=seed)
+        out["cma-es"] = dict(best=float(r["best"]), trace=r["trace"], seconds=r["seconds"],
+                             sigma0=r["sigma0"], popsize=r["popsize"])
+    else:
+        out["cma-es"] = None
+    if log:
+        log(f"random search at the same budget ({budget} rollouts)")
+    r = bb.random_search(problem, budget, seed=seed)
+    out["random"] = dict(best=float(r["best"]), trace=r["trace"], seconds=r["seconds"], box=r["box"])
+    out["seconds"] = time.perf_counter() - t0
+    others = [out[m]["best"] for m in ("cma-es", "random") if out[m] is not None]
+    out["gradient_lowest"] = bool(all(out["gradient"]["best"] < v for v in others))
+    return out

@@ -1,0 +1,206 @@
+"""The gradient tuner's loop: optax steps on the objective, checkpoints, resume; and the
+measurement that picks forward or reverse mode.
+
+A checkpoint (``DIR/checkpoint.pkl``, every ``checkpoint_every`` steps) holds the raw
+parameters, the optimiser state and the history; a tune started again with the same
+options (the same :meth:`TuneConfig.key`) in the same directory resumes from it and
+continues the same history.
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import pickle
+import sys
+import time
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from tqdm.auto import tqdm
+
+from .._errors import ConfigError
+from ._config import Problem, TuneConfig, make_optimizer
+
+CHECKPOINT = "checkpoint.pkl"
+
+
+def measure_costs(problem: Problem, raw, modes=("forward", "reverse"), repeats: int = 3) -> dict:
+    """Wall time of one batch of forward rollouts and of one gradient per mode (compiled).
+
+    Returns ``{"forward_rollout_s", "rollout_compile_s", "<mode>_grad_s", "<mode>_ratio",
+    "<mode>_compile_s"}`` (the compile times include the first run);
+    every evaluation counts its rollouts in ``problem.objective.rollouts``.
+    """
+    obj, eps = problem.objective, problem.eps_at(0)
+    out = {}
+    t0 = time.perf_counter()
+    obj.per_scenario(raw, eps)
+    out["rollout_compile_s"] = time.perf_counter() - t0
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        obj.per_scenario(raw, eps)
+        ts.append(time.perf_counter() - t0)
+    out["forward_rollout_s"] = float(np.median(ts))
+    for mode in modes:
+        t0 = time.perf_counter()
+        obj.value_and_grad(raw, eps, mode)
+        out[f"{mode}_compile_s"] = time.perf_counter() - t0
+        ts = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            obj.value_and_grad(raw, eps, mode)
+            ts.append(time.perf_counter() - t0)
+        out[f"{mode}_grad_s"] = float(np.median(ts))
+        out[f"{mode}_ratio"] = out[f"{mode}_grad_s"] / out["forward_rollout_s"]
+    return out
+
+
+
+def _terms(problem: Problem, J, aux) -> dict:
+    """The objective's terms, averaged over the scenarios (mean aggregation: they sum to it)."""
+    obj = problem.objective
+    ok = aux["failure"] == 0
+    s_iae, s_isv = np.asarray(obj._s_iae), np.asarray(obj._s_isv)
+    iae_t = np.where(ok, obj.iae_weight * aux["iae"] / s_iae, 0.0)
+    isv_t = np.where(ok, (1 - obj.iae_weight) * aux["isv"] / s_isv, 0.0)
+    fail_t = np.where(ok, 0.0, J)
+    return dict(iae_term=float(np.mean(iae_t)), isv_term=float(np.mean(isv_t)),
+                fail_term=float(np.mean(fail_t)), stable=int(np.sum(ok)),
+                iae_stable_sum=float(np.sum(np.where(ok, aux["iae"], 0.0))),
+                isv_stable_sum=float(np.sum(np.where(ok, aux["isv"], 0.0))))
+
+
+def _gain_columns(gains) -> dict:
+    d = gains.as_dict()
+    return {f"{k}_{ax}": float(v[i]) for k, v in d.items() for i, ax in enumerate("xy")}
+
+
+def _save_checkpoint(path: pathlib.Path, state: dict):
+    tmp = path.with_suffix(".tmp")
+    with open(tmp, "wb") as fh:
+        pickle.dump(state, fh)
+    os.replace(tmp, path)
+
+
+def _load_checkpoint(path: pathlib.Path, config: TuneConfig):
+    if not path.is_file():
+        return None
+    with open(path, "rb") as fh:
+        state = pickle.load(fh)
+    if state.get("key") != config.key():
+        raise ConfigError(f"{path} was written by a tune with other options; run with the same "
+                          "options to resume it, or pass --fresh to start again")
+    return state
+
+
+def optimise(problem: Problem, *, out_dir=None, resume: bool = True, progress: bool = True,
+             callback: Callable | None = None, log=None, measure: bool = True) -> dict:
+    """Run the gradient tuner; returns the state (history, best raw, timings, rollouts).
+
+    ``callback(step, row)`` is called after each step (it may raise to interrupt: the
+    last checkpoint then lets a new call resume). ``measure=False`` skips the timing of
+    the gradient against the forward rollouts (then ``grad_mode`` must not be ``auto``).
+    """
+    cfg, obj = problem.config, problem.objective
+    out = pathlib.Path(out_dir) if out_dir is not None else None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+    ck_path = out / CHECKPOINT if out is not None else None
+    opt, lr_fn = make_optimizer(cfg)
+    state = _load_checkpoint(ck_path, cfg) if (resume and ck_path is not None) else None
+    if state is not None:
+        raw = jnp.asarray(state["raw"])
+        opt_state = jax.tree.map(jnp.asarray, state["opt_state"])
+        if log:
+            log(f"resuming from {ck_path} at step {state['step']} of {cfg.steps}")
+        obj.rollouts += state["rollouts"]  # this process's references plus the checkpointed run's
+        state["resumed_at"] = state["step"]
+    else:
+        raw = jnp.asarray(problem.raw0)
+        opt_state = opt.init(raw)
+        state = dict(key=cfg.key(), step=0, history=[], best=None, rollouts=obj.rollouts,
+                     timings={}, grad_mode=None, elapsed_s=0.0, resumed_at=None)
+    # Gradient mode: by measurement (auto) or as given.
+    if state["grad_mode"] is None and not measure:
+        if cfg.grad_mode == "auto":
+            raise ConfigError("grad_mode auto needs the measurement")
+        state["grad_mode"] = cfg.grad_mode
+    if state["grad_mode"] is None:
+        if cfg.grad_mode == "auto":
+            costs = measure_costs(problem, raw)
+            mode = min(("forward", "reverse"), key=lambda m: costs[f"{m}_grad_s"])
+        else:
+            costs = measure_costs(problem, raw, modes=(cfg.grad_mode,))
+            mode = cfg.grad_mode
+        state["timings"] = costs
+        state["grad_mode"] = mode
+        state["rollouts"] = obj.rollouts
+    mode = state["grad_mode"]
+    bar = None
+    if progress:
+        bar = tqdm(total=cfg.steps, initial=state["step"], desc=f"tune {cfg.controller}",
+                   unit="step", file=sys.stderr)
+    t_run = time.perf_counter()
+    elapsed0 = state["elapsed_s"]
+
+    def checkpoint():
+        if ck_path is None:
+            return
+        snap = dict(state, raw=np.asarray(raw), opt_state=jax.tree.map(np.asarray, opt_state),
+                    elapsed_s=elapsed0 + time.perf_counter() - t_run, rollouts=obj.rollouts)
+        _save_checkpoint(ck_path, snap)
+
+    try:
+        while state["step"] < cfg.steps:
+            k = state["step"]
+            eps = problem.eps_at(k)
+            t0 = time.perf_counter()
+            val, grad, J, aux = obj.value_and_grad(raw, eps, mode)
+            dt = time.perf_counter() - t0
+            gains = problem.param.gains(raw, eps)
+            row = dict(step=k, objective=val, **_terms(problem, J, aux), lr=float(lr_fn(k)),
+                       grad_norm=float(np.linalg.norm(grad)), nonfinite_zeroed=obj.nonfinite_grad_entries,
+                       rollouts=obj.rollouts,
+                       wall_s=round(elapsed0 + time.perf_counter() - t_run, 3), step_s=round(dt, 4),
+                       **_gain_columns(gains))
+            state["history"].append(row)
+            if state["best"] is None or val < state["best"]["objective"]:
+                state["best"] = dict(objective=val, raw=np.asarray(raw), step=k)
+            updates, opt_state = opt.update(jnp.asarray(grad), opt_state, raw)
+            raw = optax.apply_updates(raw, updates)
+            state["step"] = k + 1
+            state["rollouts"] = obj.rollouts
+            if bar is not None:
+                bar.set_postfix(objective=f"{val:.4g}", stable=f"{row['stable']}/{obj.n}")
+                bar.update(1)
+            if state["step"] % cfg.checkpoint_every == 0 or state["step"] == cfg.steps:
+                checkpoint()
+            if callback is not None:
+                callback(k, row)
+    except KeyboardInterrupt:
+        if bar is not None:
+            bar.close()
+        raise
+    if bar is not None:
+        bar.close()
+    state["raw"] = np.asarray(raw)
+    state["elapsed_s"] = elapsed0 + time.perf_counter() - t_run
+    state["rollouts"] = obj.rollouts
+    return state
+
+
+def final_raw(problem: Problem, state: dict) -> tuple[np.ndarray, str]:
+    """The tuned point: the best evaluated iterate (or the last one under eps annealing)."""
+    if problem.config.eps_final is not None or state["best"] is None:
+        return np.asarray(state["raw"]), "last iterate (eps annealed)"
+    # the last update was never evaluated: evaluate it and keep the better
+    v_last, _, _ = problem.objective.value(state["raw"], problem.final_eps)
+    if v_last < state["best"]["objective"]:
+        return np.asarray(state["raw"]), f"last iterate (objective {v_last:.6g})"
+    b = state["best"]
+    return np.asarray(b["raw"]), f"best iterate, step {b['step']} (objective {b['objective']:.6g})"
