@@ -17,8 +17,7 @@ import numpy as np
 import pandas as pd
 
 import biglide_jax as bj
-from biglide_jax.io._plotting import COLORS, plt
-from biglide_jax.studies._sweep import run_sweep
+from biglide_jax.io import COLORS, new_figure
 
 
 def main(argv=None):
@@ -36,7 +35,7 @@ def main(argv=None):
     rows = []
     for c in bj.CONTROLLERS:
         d = out / c
-        summary = run_sweep(c, d, samples=args.samples, seed=args.seed, params=params,
+        summary = bj.run_sweep(c, d, samples=args.samples, seed=args.seed, params=params,
                             config={"plant": args.plant})
         res = pd.read_parquet(d / "results.parquet")
         for t, g in res.groupby("trajectory"):
@@ -49,7 +48,8 @@ def main(argv=None):
         print(f"{c}: failure rate {summary['failure_rate']:.3f}")
     table = pd.DataFrame(rows)
     table.to_csv(out / "comparison.csv", index=False)
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
+    fig = new_figure(figsize=(12, 4.5))
+    axes = fig.subplots(1, 2)
     trajs = sorted(table["trajectory"].unique())
     w = 0.8 / len(bj.CONTROLLERS)
     for j, c in enumerate(bj.CONTROLLERS):

@@ -7,11 +7,13 @@ import subprocess
 import sys
 import textwrap
 
+import jax
 import numpy as np
 import pandas as pd
 import pytest
 
 import biglide_jax as bj
+from biglide_jax.cli import main
 from biglide_jax.studies._eval import evaluate, parse_gain_table, read_table
 from biglide_jax.studies._sweep import load_config, run_sweep, sample_parameters
 
@@ -72,8 +74,6 @@ def test_eval_refuses_bad_columns(drop, extra, pattern):
 
 
 def test_cli_eval_exit_codes(tmp_path):
-    from biglide_jax.cli import main
-
     good = tmp_path / "g.csv"
     _gain_frame().to_csv(good, index=False)
     out = tmp_path / "r.csv"
@@ -152,8 +152,6 @@ def test_sample_parameters_independent_of_range():
 
 def test_sensor_quantization_and_noise_are_deterministic():
     plant = bj.make_plant(P, "rigid", 0.0)
-    import jax
-
     sensed = bj.SensedPlant(plant, quantum=1e-3, noise=0.0)
     m = sensed.measure(np.array([0.01234, 0.04567, 0.0, 0.0]))
     np.testing.assert_allclose(m.P, [0.012, 0.046], atol=1e-15)

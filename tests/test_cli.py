@@ -1,6 +1,8 @@
 """The `biglide` command: interfaces other tools rely on, and clean errors on bad input."""
 
+import csv
 import json
+import os
 import subprocess
 import sys
 
@@ -110,11 +112,24 @@ def test_console_script_no_traceback():
     assert "outside the workspace" in out.stderr and "Traceback" not in out.stderr
 
 
+def test_import_leaves_matplotlib_backend_alone():
+    """Importing the package chooses no matplotlib backend: the user's (here svg) stays."""
+    code = "import biglide_jax, matplotlib; print(matplotlib.get_backend())"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                         env=dict(os.environ, MPLBACKEND="svg"))
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "svg"
+
+
+def test_bench_is_not_a_command(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["bench", "--help"])
+    assert exc.value.code == 2 and "invalid choice: 'bench'" in capsys.readouterr().err
+
+
 @pytest.mark.slow
 def test_reproduce_writes_everything(tmp_path, capsys):
     assert main(["reproduce", "--out", str(tmp_path), "--no-progress", "--capacity-iters", "2"]) == 0
-    import csv
-
     rows = list(csv.DictReader(open(tmp_path / "metrics.csv")))
     assert len(rows) == 40
     assert list(rows[0])[:9] == ["controller", "trajectory", "dm", "iae_x", "iae_y", "isv_1", "isv_2",

@@ -28,7 +28,9 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 import biglide_jax as bj
-import biglide_jax.tuning._tune as tu
+import biglide_jax.studies._reproduce as rp
+import biglide_jax.tuning as tu
+from biglide_jax.cli import main as cli_main
 from biglide_jax.tuning._objective import Objective, Scenario, aggregate, parse_scenarios
 from biglide_jax.tuning._param import FAMILIES, Parameterisation
 
@@ -282,8 +284,6 @@ def test_tuned_gains_from_dir(tmp_path):
 def test_reproduce_adds_tuned_controllers(tmp_path):
     """``biglide reproduce --tuned``: the tuned rows are the same rollouts as ``biglide eval``
     of those gains, and the report compares them with the baseline."""
-    import biglide_jax.studies._reproduce as rp
-
     d = tmp_path / "tune" / "smc-bs-rigid"
     d.mkdir(parents=True)
     gains = {"k": [14.0, 14.0], "beta": [12.0, 12.0], "gamma": [150.0, 150.0], "eps": [0.05, 0.05]}
@@ -322,8 +322,6 @@ def test_config_is_validated():
 @pytest.mark.slow
 def test_cli_tune_writes_outputs(tmp_path, capsys):
     out = tmp_path / "t"
-    from biglide_jax.cli import main as cli_main
-
     rc = cli_main(["tune", "--controller", "smc-bs", "--plant", "rigid", "--steps", "3",
                   "--scenarios", "T2@0.816", "--out", str(out), "--json", "--no-progress",
                   "--grad-mode", "forward", "--capacity-iters", "1", "--no-exact"])

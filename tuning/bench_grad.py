@@ -18,7 +18,7 @@ import argparse
 import json
 import sys
 
-import biglide_jax.tuning._tune as tu
+import biglide_jax.tuning as tu
 
 
 def main(argv=None):

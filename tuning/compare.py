@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import dataclasses
 import json
 import pathlib
 import sys
@@ -24,12 +23,9 @@ import time
 
 import numpy as np
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-
-import baselines  # noqa: E402
-
-import biglide_jax as bj  # noqa: E402
-import biglide_jax.tuning._tune as tu  # noqa: E402
+import biglide_jax as bj
+import biglide_jax.tuning as tu
+from biglide_jax.io import new_figure
 
 
 def main(argv=None):
@@ -39,8 +35,8 @@ def main(argv=None):
     ap.add_argument("--budget", type=int, default=tu.DEFAULT_STEPS * 8,
                     help="rollouts per method and seed (default: the tuner's 200 steps x 8 scenarios)")
     ap.add_argument("--seeds", type=int, default=3, help="seeds of CMA-ES and random search (default 3)")
-    ap.add_argument("--sigma0", type=float, default=baselines.CMA_SIGMA0,
-                    help=f"CMA-ES initial step in raw units (default {baselines.CMA_SIGMA0:g})")
+    ap.add_argument("--sigma0", type=float, default=tu.CMA_SIGMA0,
+                    help=f"CMA-ES initial step in raw units (default {tu.CMA_SIGMA0:g})")
     ap.add_argument("--grad-mode", default="forward", choices=["forward", "reverse"],
                     help="gradient mode of the tuner (default forward, the measured faster one)")
     ap.add_argument("--strict", action="store_true")
@@ -57,12 +53,12 @@ def main(argv=None):
     problem = tu.build_problem(cfg, params)
     n = problem.objective.n
     base_val, _, _ = problem.objective.value_gains(problem.objective.baseline_gains)
-    runs = [baselines.gradient(problem, args.budget)]
+    runs = [tu.gradient(problem, args.budget)]
     print(f"gradient: best {runs[-1]['best']:.6g} in {runs[-1]['seconds']:.0f} s", file=sys.stderr)
     for seed in range(args.seeds):
-        runs.append(baselines.cma_es(problem, args.budget, sigma0=args.sigma0, seed=seed))
+        runs.append(tu.cma_es(problem, args.budget, sigma0=args.sigma0, seed=seed))
         print(f"cma-es seed {seed}: best {runs[-1]['best']:.6g} in {runs[-1]['seconds']:.0f} s", file=sys.stderr)
-        runs.append(baselines.random_search(problem, args.budget, seed=seed))
+        runs.append(tu.random_search(problem, args.budget, seed=seed))
         print(f"random seed {seed}: best {runs[-1]['best']:.6g} in {runs[-1]['seconds']:.0f} s", file=sys.stderr)
     # stability of each best point (evaluated once more, outside the budgets)
     for r in runs:
@@ -79,9 +75,8 @@ def main(argv=None):
             for t in r["trace"]:
                 w.writerow([r["method"], r.get("seed", ""), t["rollouts"], repr(t["objective"]), repr(t["best"])])
 
-    from biglide_jax.io._plotting import plt
-
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    fig = new_figure(figsize=(7, 4.5))
+    ax = fig.subplots()
     colors = {"gradient": "C0", "cma-es": "C1", "random": "C2"}
     drawn = set()
     for r in runs:
@@ -99,7 +94,6 @@ def main(argv=None):
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(out / "compare.png", dpi=110)
-    plt.close(fig)
 
     def agg(method):
         sel = [r for r in runs if r["method"] == method]

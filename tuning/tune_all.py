@@ -6,7 +6,7 @@ the elastic and the rigid plant) into ``results/tune/<config name>/``.
     python tuning/tune_all.py configs/smc-bs-rigid.json --steps 100
     biglide reproduce --tuned results/tune          # (once wired) adds them to the paper's comparison
 
-A config is a JSON object of ``biglide_jax.tuning._tune.TuneConfig`` fields (``controller``,
+A config is a JSON object of ``biglide_jax.tuning.TuneConfig`` fields (``controller``,
 ``plant``, ``steps``, ``objective``, ``strict``, ...); anything not given takes the
 ``biglide tune`` default. An interrupted run resumes from its checkpoint when started
 again. The last stdout line is a JSON list of one summary per config.
@@ -21,7 +21,8 @@ import pathlib
 import sys
 import time
 
-import biglide_jax.tuning._tune as tu
+import biglide_jax.tuning as tu
+from biglide_jax.io import jsonable
 
 HERE = pathlib.Path(__file__).resolve().parent
 
@@ -63,7 +64,7 @@ def main(argv=None):
                               gradient_lowest=tg.get("gradient_lowest"), rollouts=res["rollouts"],
                               seconds=round(time.perf_counter() - t0, 1), gains=res["gains"]))
         print(json.dumps(summaries[-1]), file=sys.stderr)
-    print(json.dumps(tu._clean(summaries)))
+    print(json.dumps(jsonable(summaries)))
     return 0
 
 

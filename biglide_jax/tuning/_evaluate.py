@@ -87,16 +87,16 @@ def evaluate_result(problem: Problem, gains, out_dir, *, counter, log=None) -> d
         dm_max = float(params.dm_paper)
         for label, g in (("baseline", base), ("tuned", tuned)):
             per = payload_capacity(params, cfg.plant, cfg.controller, gains=g, dm_max=dm_max,
-                                         iters=cfg.capacity_iters, measurement=cfg.measurement,
-                                         counter=counter)
+                                   iters=cfg.capacity_iters, measurement=cfg.measurement,
+                                   counter=counter)
             cap[label] = dict(per_trajectory=per, capacity=min(per.values()))
         cap["dm_max"] = dm_max
         # beyond the study's range, for information: up to three times the paper's payload
         ext = {}
         for label, g in (("baseline", base), ("tuned", tuned)):
             per = payload_capacity(params, cfg.plant, cfg.controller, gains=g, dm_max=3 * dm_max,
-                                         iters=cfg.capacity_iters, measurement=cfg.measurement,
-                                         counter=counter)
+                                   iters=cfg.capacity_iters, measurement=cfg.measurement,
+                                   counter=counter)
             ext[label] = dict(per_trajectory=per, capacity=min(per.values()))
         cap["extended"] = dict(dm_max=3 * dm_max, **ext)
         cap["seconds"] = time.perf_counter() - t0

@@ -169,8 +169,8 @@ def write_report(path, problem: Problem, result: dict):
                          f"{_fmt(rb['isv_1'] + rb['isv_2'])} | {_fmt(rt['isv_1'] + rt['isv_2'])} | {st(rb)} | {st(rt)} |")
         lines.append(f"| stable | | | | | {sum(r['stable'] for r in b)}/{len(b)} | {sum(r['stable'] for r in t)}/{len(t)} |")
     cap = ev.get("capacity") or {}
-    lines += ["", "## Targets (issue 5, item 6)", "",
-              "Evaluated independently of the objective by `biglide eval`'s code (`_eval.evaluate`) on "
+    lines += ["", "## Targets", "",
+              "Evaluated independently of the objective by `biglide eval`'s code (`biglide_jax.evaluate`) on "
               f"`gains.csv` with the tanh sign as tuned; to repeat: `biglide eval --controller {cfg.controller} "
               f"--gains {result['out']}/gains.csv --plant {cfg.plant} --out eval.csv`"
               + (" (gain_id 0 the baseline, 1 the tuned gains)." if not cfg.controller.startswith("pid")
