@@ -313,6 +313,10 @@ def test_config_is_validated():
         tu.TuneConfig(controller="nope").check()
     with pytest.raises(bj.ConfigError):
         tu.TuneConfig(objective="median").check()
+    with pytest.raises(bj.ConfigError, match="measurement"):
+        tu.TuneConfig(measurement="camera").check()
+    with pytest.raises(bj.ConfigError, match="friction"):
+        tu.TuneConfig(friction="viscous").check()
     with pytest.raises(bj.ConfigError):
         tu.TuneConfig(tune_eps=True, eps_final=0.02).check()
     with pytest.raises(bj.ConfigError):

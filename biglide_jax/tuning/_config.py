@@ -22,7 +22,7 @@ from .._errors import ConfigError
 from ..controllers import CONTROLLERS, DEFAULT_OMEGA, make_controller
 from ..controllers._smc import DEFAULT_EPS
 from ..model._params import paper_params
-from ..studies._simulate import PLANTS
+from ..studies._simulate import FRICTIONS, MEASUREMENTS, PLANTS
 from ..trajectories._trajectories import paper_trajectory
 from ._objective import (
     AGGREGATIONS, DEFAULT_CVAR_ALPHA, DEFAULT_FAIL_PENALTY, DEFAULT_IAE_WEIGHT,
@@ -84,6 +84,7 @@ class TuneConfig:
     def check(self):
         for value, what, allowed in (
                 (self.controller, "controller", CONTROLLERS), (self.plant, "plant", PLANTS),
+                (self.measurement, "measurement", MEASUREMENTS), (self.friction, "friction", FRICTIONS),
                 (self.objective, "objective", AGGREGATIONS), (self.normalise, "normalisation", NORMALISATIONS),
                 (self.optimizer, "optimizer", OPTIMIZERS), (self.schedule, "schedule", SCHEDULES),
                 (self.grad_mode, "gradient mode", GRAD_MODES)):
