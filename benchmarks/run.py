@@ -1,21 +1,58 @@
-"""Run the throughput benchmark of issue 6 and write BENCHMARKS.md (``biglide bench``).
+"""Run the throughput benchmark and write its section of BENCHMARKS.md.
 
-    python benchmarks/run.py            # full run, about 8-10 minutes on 2 cores
-    python benchmarks/run.py --quick    # batches 1 and 64 only
+    python benchmarks/run.py                      # full run, about 8-10 minutes on 2 cores
+    python benchmarks/run.py --quick --no-write   # batches 1 and 64 only, printed (about 5 min)
 
-The benchmark itself lives in ``biglide_jax/_bench.py`` (so that ``biglide bench`` works
-from an installed package); this file is a thin wrapper that writes the report next to
-the repository's README. The NumPy vector field and the C loop it compares against are
-``benchmarks/numpy_field.py`` and ``benchmarks/rollout.c``.
+The measurements are ``harness.py`` (JAX in subprocesses: ``workers.py``, ``startup.py``),
+the baselines ``baselines.py`` (SciPy over the NumPy model of ``reference_model.py``, the
+C loop of ``rollout.c``), the markdown ``report.py``.
 """
 
+from __future__ import annotations
+
+import argparse
+import json
 import pathlib
 import sys
 
-from biglide_jax._bench import main
+from harness import run_all
+from report import report, write_markdown
+
+DEFAULT_OUT = pathlib.Path(__file__).resolve().parent.parent / "BENCHMARKS.md"
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="python benchmarks/run.py",
+        description="Measure batched rollouts, SciPy LSODA, a scalar C loop, gradients, start-up "
+                    "and memory on this machine and write the report.")
+    ap.add_argument("--out", default=str(DEFAULT_OUT),
+                    help="markdown file to write (default: the repository's BENCHMARKS.md)")
+    ap.add_argument("--json", default=None, help="also write every figure as JSON here")
+    ap.add_argument("--quick", action="store_true", help="batches 1 and 64 only (a smoke test)")
+    ap.add_argument("--reps", type=int, default=3, help="timed repetitions per figure (best is kept)")
+    ap.add_argument("--scipy-runs", type=int, default=3, help="SciPy rollouts timed (default: %(default)s)")
+    ap.add_argument("--no-write", action="store_true", help="print the report instead of writing it")
+    return ap
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
+
+    def log(msg):
+        print(msg, file=sys.stderr, flush=True)
+
+    res = run_all(quick=args.quick, reps=args.reps, scipy_runs=args.scipy_runs, log=log)
+    if args.json:  # first: the measurements survive a failure of the report
+        pathlib.Path(args.json).write_text(json.dumps(res, indent=1))
+    body = report(res)
+    if args.no_write:
+        print(body)
+    else:
+        write_markdown(pathlib.Path(args.out), body)
+        log(f"[bench] wrote {args.out}")
+    return 0
+
 
 if __name__ == "__main__":
-    args = sys.argv[1:]
-    if not any(a == "--out" or a.startswith("--out=") for a in args):
-        args += ["--out", str(pathlib.Path(__file__).resolve().parent.parent / "BENCHMARKS.md")]
-    sys.exit(main(args))
+    sys.exit(main())
