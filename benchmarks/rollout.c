@@ -2,10 +2,10 @@
  *
  * smc-bs (tanh switching, link measurement) on the elastic plant (smooth Stribeck
  * friction) along a quintic reference; IAE and ISV integrated as four extra states.
- * Written from shared/spec/MODEL.md, the same equations as benchmarks/numpy_field.py.
+ * Written from shared/spec/MODEL.md, the same equations as benchmarks/reference_model.py.
  * State: q_a1 q_a2 x y dq_a1 dq_a2 dx dy IAE_x IAE_y ISV_1 ISV_2.
  *
- * Built and run by `biglide bench` (gcc -O3, no other flags). Input on stdin, one number
+ * Built and run by benchmarks/baselines.py (gcc -O3, no other flags). Input on stdin, one number
  * per token:  plant parameters (NP of them, in the order of PNAMES below), the
  * controller's nominal m m1 m2 ms1 ms2 J1 J2 g a, the gains k[2] beta[2] gamma[2] eps[2],
  * the reference P0[2] P1[2] move_time, horizon, dt, the 8-number initial state, and the
