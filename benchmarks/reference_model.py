@@ -44,7 +44,6 @@ TAU_STICK = 1e-3  # s
 FRICTIONS = ("smooth", "exact", "none")
 MEASUREMENTS = ("link", "motor")
 SIGNS = ("exact", "tanh", "sat")
-CONTROLLERS = ("pid-joint", "pid-op", "ctc", "smc", "smc-bs")
 
 
 # --------------------------------------------------------------------------------------
