@@ -177,7 +177,7 @@ def report(res) -> str:
              "friction law's slope at zero velocity (time constant m_a v_eps / Gfc = 2 ms) and the "
              "kinks of |e| in the IAE are crossed at every velocity reversal and zero crossing, which "
              "a 2 ms step does not resolve. The continuous adjoint forms df/dZ explicitly up to "
-             "batch 8 and transposes the field per point above (`_fastloop._JACOBIAN_MAX_BATCH`). "
+             "batch 8 and transposes the field per point above (`biglide_jax/sim/_adjoint.py`, `_JACOBIAN_MAX_BATCH`). "
              "Target: at most 4x.\n")
     # startup
     st = res["startup"]

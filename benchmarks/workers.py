@@ -112,7 +112,7 @@ def _gradient_modes(plant, ctrl, traj, unflat, method, v0):
     """(J, {mode: gradient function}) of sum(IAE) for one method; V has a member axis."""
     solver = solver_config(method)
     if method["solver"] == "default":
-        fwd_solver = bj.SolverConfig(adjoint="forward")
+        fwd_solver = bj.SolverConfig(differentiation="forward")
 
         def J(v, s=solver):
             return jnp.sum(bj.rollout(plant, ctrl, unflat(v[0]), traj, solver=s).iae)

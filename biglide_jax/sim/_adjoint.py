@@ -38,7 +38,7 @@ def scan_steps(advance, field, h, first, count, coef, carry, ftype, adjoint):
       Norsett & Wanner, *Solving ODEs I*, II.6, dense output). The result is the gradient
       of the continuous-time criteria to the order of the integration, not the exact
       derivative of the discrete scheme (``"checkpoint"``); as dt shrinks both converge
-      to the same gradient (``tests/test_fastloop.py``). Per step it costs two
+      to the same gradient (``tests/test_fixedstep.py``). Per step it costs two
       linearisations of the field (at ``t_k``, shared with the next step backwards, and at
       the midpoint, shared by two stages), four transposes of df/dZ and two of df/dcoef;
       up to ``_JACOBIAN_MAX_BATCH`` members df/dZ is formed explicitly instead, for all

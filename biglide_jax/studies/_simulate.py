@@ -1,8 +1,9 @@
 """Named, validated entry points: build plants, trajectories and gains, run one simulation.
 
 Everything here runs outside jit and raises the library's typed errors on bad input;
-the CLI is a thin layer over it. The plant registries the layers above use (``PLANTS``,
-``make_plant``, ``FRICTIONS``, ``MEASUREMENTS``) are taken from here, one place.
+the CLI is a thin layer over it. The plant registry (``PLANTS``, ``make_plant``,
+``FRICTIONS``, ``MEASUREMENTS``) lives in ``biglide_jax.plants``; it is re-exported here
+for the layers above.
 """
 
 from __future__ import annotations
@@ -16,38 +17,13 @@ from .._errors import ConfigError, ParameterError
 from ..controllers import DEFAULT_OMEGA, check_omega, make_controller
 from ..model._kinematics import check_pose
 from ..model._params import Params, paper_params
-from ..plants import ElasticPlant, RigidPlant
-from ..plants._elastic import FRICTIONS, MEASUREMENTS
+from ..plants import FRICTIONS, MEASUREMENTS, PLANTS, check_payload, make_plant
 from ..sim._batch import run_batch
 from ..sim._closedloop import FAILURE_TEXT, STARTS, SolverConfig, failure_reason
 from ..trajectories._trajectories import AbstractTrajectory, Quintic, check_reference, paper_trajectory
 
 __all__ = ["FRICTIONS", "MEASUREMENTS", "PLANTS", "SimResult", "check_payload", "make_gains", "make_plant",
            "make_trajectory", "simulate"]
-
-PLANTS = ("elastic", "rigid")
-
-
-def check_payload(dm) -> float:
-    try:
-        dm = float(dm)
-    except (TypeError, ValueError):
-        raise ParameterError(f"payload dm = {dm!r} is not a number") from None
-    if not np.isfinite(dm) or dm < 0:
-        raise ParameterError(f"payload dm = {dm} kg is invalid: must be finite and >= 0")
-    return dm
-
-
-def make_plant(params: Params, kind: str = "elastic", dm: float = 0.0, *, measurement: str = "link",
-               friction: str = "smooth"):
-    """The ``elastic`` (default) or ``rigid`` plant carrying payload ``dm``."""
-    dm = check_payload(dm)
-    if kind == "elastic":
-        return ElasticPlant(params, dm, friction=friction, measurement=measurement)
-    if kind == "rigid":
-        return RigidPlant(params, dm)
-    raise ConfigError(f"unknown plant {kind!r}; allowed: {', '.join(PLANTS)}")
-
 
 def make_trajectory(params: Params, name: str | None = None, *, start=None, end=None,
                     move_time: float = 1.0, horizon: float = 2.0) -> AbstractTrajectory:

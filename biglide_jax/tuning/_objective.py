@@ -65,7 +65,7 @@ from ..sim._batch import criteria_rows, run_batch, stack
 from ..sim._closedloop import SolverConfig, rollout
 from ..controllers import DEFAULT_OMEGA, make_controller
 from .._errors import ConfigError
-from ..model._kinematics import FLAG_HIGH, FLAG_LOW, FLAG_STROKE
+from .._failure import FLAG_HIGH, FLAG_LOW, FLAG_STROKE
 from ..studies._simulate import make_plant
 from ..trajectories._trajectories import PAPER_TRAJECTORIES, paper_trajectory
 
@@ -270,8 +270,8 @@ class Objective:
     def _build(self):
         ctrl, w, P, T = self.ctrl, self.iae_weight, self.fail_penalty, self.horizon
         rho = self.survival_weight
-        fwd_solver = dataclasses.replace(self.solver, adjoint="forward")
-        rev_solver = dataclasses.replace(self.solver, adjoint="reverse")
+        fwd_solver = dataclasses.replace(self.solver, differentiation="forward")
+        rev_solver = dataclasses.replace(self.solver, differentiation="reverse")
 
         def cost(gains, plant, traj, s_iae, s_isv, solver):
             r = rollout(plant, ctrl, gains, traj, solver=solver)
@@ -371,7 +371,7 @@ class Objective:
             make_plant(self.params, plant, s.dm, measurement=self.measurement, friction=self.friction)
             for s in self.scenarios]
         out = run_batch(plants, ctrl, list(gl), self.trajs, chunk=self.n,
-                        solver=solver or dataclasses.replace(self.solver, adjoint="reverse"))
+                        solver=solver or dataclasses.replace(self.solver, differentiation="reverse"))
         self.rollouts += self.n
         return criteria_rows(out)
 
