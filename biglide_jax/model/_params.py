@@ -15,6 +15,7 @@ from typing import Any, Mapping
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 
 from .._errors import ParameterError
 
@@ -168,8 +169,6 @@ def validate(params: Params) -> Params:
 
     Works on scalar parameters and on batched ones (every member is checked).
     """
-    import numpy as np
-
     vals = {}
     for name in PARAM_NAMES:
         arr = np.asarray(getattr(params, name), dtype=float)

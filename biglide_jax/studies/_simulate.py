@@ -13,7 +13,7 @@ from typing import Mapping
 
 import numpy as np
 
-from .._errors import ConfigError, ParameterError
+from .._errors import ConfigError
 from ..controllers import DEFAULT_OMEGA, check_omega, make_controller
 from ..model._kinematics import check_pose
 from ..model._params import Params, paper_params
