@@ -1,8 +1,13 @@
 """biglide-jax: a differentiable JAX simulator and gain tuner for the Biglide robot."""
 
+import os
+
 import jax
 
-jax.config.update("jax_enable_x64", True)
+# float64 by default: the criteria of the lightly damped loops need it (README, "Precision:
+# float64"). A JAX_ENABLE_X64 set by the user is their choice, which JAX has already read.
+if "JAX_ENABLE_X64" not in os.environ:
+    jax.config.update("jax_enable_x64", True)
 
 from ._errors import BiglideError, ConfigError, GainError, ParameterError, WorkspaceError
 from .model._params import PARAM_INFO, PARAM_NAMES, Params, load_params, paper_params, params_from_mapping, validate
