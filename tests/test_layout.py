@@ -92,25 +92,25 @@ def imports_of(name: str, path: pathlib.Path, mods) -> list[dict]:
     package = name if path.name == "__init__.py" else name.rpartition(".")[0]
     found = []
 
-    def add(target, node, where):
+    def add(target, node, place):
         internal = target == root or target.startswith(root + ".")
         if internal:
             # the longest prefix that is a module of the package (`from .x import f` loads x)
             while target not in mods and "." in target:
                 target = target.rpartition(".")[0]
-        found.append(dict(target=target, line=node.lineno, where=where, internal=internal,
+        found.append(dict(target=target, line=node.lineno, where=place, internal=internal,
                           text=ast.unparse(node)))
 
-    def visit(node, where):
+    def visit(node, place):
         for child in ast.iter_child_nodes(node):
-            inner = where
+            inner = place
             if isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda, ast.ClassDef)):
                 inner = "function"
-            elif where == "top" and isinstance(child, (ast.Try, ast.If, ast.With)):
+            elif place == "top" and isinstance(child, (ast.Try, ast.If, ast.With)):
                 inner = "guarded"
             if isinstance(child, ast.Import):
                 for alias in child.names:
-                    add(alias.name, child, where)
+                    add(alias.name, child, place)
             elif isinstance(child, ast.ImportFrom):
                 if child.level:
                     up = package.split(".")
@@ -120,7 +120,7 @@ def imports_of(name: str, path: pathlib.Path, mods) -> list[dict]:
                     target = child.module
                 for alias in child.names:
                     sub = f"{target}.{alias.name}"
-                    add(sub if sub in mods else target, child, where)
+                    add(sub if sub in mods else target, child, place)
             visit(child, inner)
 
     root = name.split(".")[0]
