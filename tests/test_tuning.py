@@ -32,7 +32,7 @@ import biglide_jax.studies._reproduce as rp
 import biglide_jax.tuning as tu
 from biglide_jax.cli import main as cli_main
 from biglide_jax.tuning._objective import Objective, Scenario, aggregate, parse_scenarios
-from biglide_jax.tuning._param import FAMILIES, Parameterisation
+from biglide_jax.tuning._param import FAMILIES, make_parameterisation
 
 PARAMS = bj.paper_params()
 R = 0.5 * float(PARAMS.omega_r)
@@ -42,7 +42,7 @@ SCEN = (Scenario("T1", 0.816), Scenario("T2", 0.0))
 
 def _param(name, **kw):
     ctrl = bj.make_controller(name, PARAMS)
-    return Parameterisation(name, ctrl, R, poses=POSES, **kw)
+    return make_parameterisation(ctrl, R, poses=POSES, **kw)
 
 
 VARIANTS = [(n, {}) for n in FAMILIES] + [
@@ -107,7 +107,11 @@ def test_parameterisation_gradients_finite_and_equal(name, kw):
 def test_pole_placement_round_trips(name):
     par, fn = _gains_fn(name, {})
     ctrl = par.controller
-    g0 = par.start_gains(10.0) if name.startswith("pid") else ctrl.default_gains(10.0, jnp.asarray(par.poses[0]))
+    g0 = par.start_gains(10.0)
+    if not par.pose_dependent:
+        # the reference of a pose-independent family is the controller's own pole placement
+        for k, v in ctrl.default_gains(10.0, jnp.asarray(par.poses[0])).as_dict().items():
+            np.testing.assert_array_equal(np.asarray(getattr(g0, k)), v)
     g1 = fn(jnp.asarray(par.raw_from_gains(g0)))
     assert par.feasible(g1)
     if name == "pid-op":
@@ -117,6 +121,37 @@ def test_pole_placement_round_trips(name):
         return
     for k in g0.KEYS:
         np.testing.assert_allclose(np.asarray(getattr(g1, k)), np.asarray(getattr(g0, k)), rtol=1e-6)
+
+
+def test_parameterisation_found_from_the_controller():
+    """The tuner takes the parameterisation the controller class names; the tunable families
+    are the registered controllers that name one, and a controller without one is refused."""
+    assert FAMILIES == tuple(n for n, c in bj.CONTROLLERS.items() if c.parameterisation is not None)
+    assert set(FAMILIES) == {"smc-bs", "smc", "ctc", "pid-joint", "pid-op"}
+    for name in FAMILIES:
+        par = _param(name)
+        assert type(par) is bj.controller_class(name).parameterisation and par.name == name
+        assert isinstance(par, tu.AbstractParameterisation)
+
+    class Untunable(bj.CTC):
+        name = "untunable"
+        parameterisation = None
+
+    with pytest.raises(bj.ConfigError, match="no tuning parameterisation for controller 'untunable'"):
+        make_parameterisation(Untunable(PARAMS), R, poses=POSES)
+
+
+def test_raw_columns():
+    """The raw columns per family and option, in order (saved checkpoints and CMA-ES depend on it)."""
+    assert _param("smc-bs").columns == ("r", "a", "gamma")
+    assert _param("smc-bs", strict=True, tune_eps=True).columns == ("r", "a", "f", "eps")
+    assert _param("smc", strict=True).columns == ("lam", "k", "f")
+    assert _param("smc", tune_eps=True).columns == ("lam", "k", "eta", "eps")
+    for name in ("ctc", "pid-joint", "pid-op"):
+        # no switching term: strict and tune_eps change nothing
+        assert _param(name, strict=True, tune_eps=True).columns == ("p", "w", "a")
+        assert not _param(name).has_switching
+    assert _param("smc").has_switching and _param("smc-bs").size == 6
 
 
 def test_strict_start_is_made_feasible():

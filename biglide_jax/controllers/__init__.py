@@ -4,10 +4,12 @@ from __future__ import annotations
 
 from .._errors import ConfigError, GainError
 from ._base import SIGN_MODES, AbstractController, Gains, switching
-from ._ctc import CTC, CTCGains
-from ._pid import PIDGains, PIDJoint, PIDOp
+from ._constraint import DEFAULT_EPS_FLOOR, DEFAULT_SWITCHING_MAX, AbstractParameterisation
+from ._ctc import CTC, CTCGains, CTCParameterisation
+from ._pid import PIDGains, PIDJoint, PIDOp, PIDParameterisation
 from ._smc import (
-    DEFAULT_EPS, DEFAULT_SWITCHING_GAIN, SMC, SMCBackstepping, SMCBSGains, SMCGains, payload_demand,
+    DEFAULT_EPS, DEFAULT_SWITCHING_GAIN, SMC, SMCBackstepping, SMCBSGains, SMCBSParameterisation,
+    SMCGains, SMCParameterisation, payload_demand,
 )
 
 CONTROLLERS: dict[str, type[AbstractController]] = {
@@ -48,8 +50,10 @@ def check_omega(omega, omega_r, allow_above: bool = False) -> float:
 
 
 __all__ = [
-    "AbstractController", "CONTROLLERS", "CTC", "CTCGains", "DEFAULT_EPS", "DEFAULT_OMEGA",
-    "DEFAULT_SWITCHING_GAIN", "Gains", "PIDGains", "PIDJoint", "PIDOp", "SIGN_MODES", "SMC",
-    "SMCBSGains", "SMCBackstepping", "SMCGains", "check_omega", "controller_class",
+    "AbstractController", "AbstractParameterisation", "CONTROLLERS", "CTC", "CTCGains",
+    "CTCParameterisation", "DEFAULT_EPS", "DEFAULT_EPS_FLOOR", "DEFAULT_OMEGA",
+    "DEFAULT_SWITCHING_GAIN", "DEFAULT_SWITCHING_MAX", "Gains", "PIDGains", "PIDJoint", "PIDOp",
+    "PIDParameterisation", "SIGN_MODES", "SMC", "SMCBSGains", "SMCBSParameterisation",
+    "SMCBackstepping", "SMCGains", "SMCParameterisation", "check_omega", "controller_class",
     "make_controller", "payload_demand", "switching",
 ]

@@ -115,7 +115,9 @@ class AbstractController(eqx.Module):
     ``(force, d state/dt)``, all as rows of any batch shape; :meth:`force` is the same law
     on the arrays of one member. ``model`` is the nominal model the law uses (MODEL.md:
     the paper's masses, no payload); ``sign`` is how ``sgn`` is evaluated; ``n_state`` is
-    the size of the controller's own state (integrators).
+    the size of the controller's own state (integrators). ``parameterisation`` is the
+    class (a ``controllers._constraint.AbstractParameterisation``) that maps the tuner's raw
+    parameters to gains within the pole bound; a controller without one cannot be tuned.
     """
 
     # Array leaves (not Python floats), so jit traces the model instead of baking it in.
@@ -124,6 +126,7 @@ class AbstractController(eqx.Module):
 
     name: ClassVar[str]
     gains_type: ClassVar[type]
+    parameterisation: ClassVar[type | None] = None
     n_state: ClassVar[int] = 0
 
     def __check_init__(self):

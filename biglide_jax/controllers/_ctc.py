@@ -5,6 +5,10 @@ r"""Computed torque control (eqs. 34-36).
 The nominal error dynamics :math:`\dddot{\,\int e} \ldots` have the characteristic
 polynomial :math:`s^3 + k_d s^2 + k_p s + k_i`: :math:`k_p = 3\omega^2`,
 :math:`k_d = 3\omega`, :math:`k_i = \omega^3` put a triple pole at :math:`-\omega`.
+
+Tuning parameterisation (:class:`CTCParameterisation`): ``s^3 + kd s^2 + kp s + ki =
+(s + p)(s^2 + a s + b)``, the cubic of :func:`._constraint.cubic`, so every real or
+complex pole set in the half disk is reachable.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ import numpy as np
 
 from .._rows import each
 from ._base import AbstractController, Gains, computed_force
+from ._constraint import AbstractParameterisation, cubic, cubic_inv
 
 
 class CTCGains(Gains):
@@ -23,11 +28,25 @@ class CTCGains(Gains):
     ki: jnp.ndarray
 
 
+class CTCParameterisation(AbstractParameterisation):
+    """``ctc``: the error dynamics' cubic from a real pole ``p`` and a pair (``w``, ``a``)."""
+
+    base_columns = ("p", "w", "a")
+
+    def _gains(self, u, R, eps):
+        c2, c1, c0 = cubic(u, R)
+        return CTCGains(kp=c1, kd=c2, ki=c0)
+
+    def _raw_row(self, d, i, R):
+        return list(cubic_inv(d["kd"][i], d["kp"][i], d["ki"][i], R))
+
+
 class CTC(AbstractController):
     """``ctc``: feedback linearisation with the nominal model and a PID outer loop."""
 
     name = "ctc"
     gains_type = CTCGains
+    parameterisation = CTCParameterisation
     n_state = 2
 
     def law(self, k, meas, ref, state):

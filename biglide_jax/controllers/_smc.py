@@ -18,10 +18,40 @@ paper's 0.816 kg it peaks at 23.4 m/s^2 over the poses of T1-T4 (at y = 0.025, w
 operational inertia in y is smallest), so the default :data:`DEFAULT_SWITCHING_GAIN` is
 40 m/s^2, a margin of 1.7; with 20 the robot sags into the low singularity at T1. ``eps`` is the width (m/s) of the ``tanh`` or ``sat``
 boundary layer, :data:`DEFAULT_EPS`.
+
+Tuning parameterisations (:class:`SMCParameterisation`, :class:`SMCBSParameterisation`;
+see :mod:`._constraint`), nominal poles as :meth:`SMC.poles` and
+:meth:`SMCBackstepping.poles` compute them:
+
+- ``smc-bs``: the linear part has the poles of ``s^2 + (K + beta) s + (K beta + 1)``.
+  Both roots lie in the disk of radius ``R`` iff ``b = K beta + 1 <= R^2`` and
+  ``a = K + beta <= R + b / R``; with ``K, beta > 0`` the coefficients are positive, so
+  ``Re p < 0``. The raw pair ``(u_r, u_a)`` gives the split ``r = K / a`` in (0, 1) and
+  ``a`` in ``(0, a_max(r)]``, where ``a_max(r)`` is the largest sum the disk allows at
+  that split (:func:`._constraint.quad_sum_max`). ``gamma`` is
+  ``switching_max * sigmoid(u_g)``.
+- ``smc``: poles ``-lam`` and ``-k``; each is ``R * sigmoid(.)``; ``eta`` like ``gamma``.
+
+``strict``: the smoothed switching term ``gamma tanh(S/eps)`` has the linear gain
+``gamma / eps`` near ``S = 0`` (for ``sat`` the same), which adds to ``beta`` (resp.
+``k``). The strict parameterisation constrains the poles with ``beta_eff = beta + gamma
+/ eps`` (resp. ``k_eff = k + eta / eps``) and splits the effective gain with a fraction
+``f = sigmoid(u_f)``: ``gamma = f beta_eff eps``. Both pole definitions then hold: the
+linear part has ``beta < beta_eff`` (and ``K <= R``), which keeps its roots in the disk
+too.
+
+``eps`` (the tanh width, m/s) is fixed by default (:data:`DEFAULT_EPS`) and enters as an
+argument; with ``tune_eps`` it is ``eps_floor + softplus(u)``, above a floor
+(:data:`._constraint.DEFAULT_EPS_FLOOR`) that keeps the boundary layer's slope, and the
+stiffness of the ODE, finite.
 """
 
 from __future__ import annotations
 
+import abc
+from typing import ClassVar
+
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -29,6 +59,9 @@ from .._errors import GainError
 from .._rows import each
 from ..model._dynamics import operational_inertia
 from ._base import AbstractController, Gains, computed_force, switch
+from ._constraint import (
+    DELTA, AbstractParameterisation, quad_sum_max, quadratic_roots, sig_inv, softplus_inv, unit, unit_inv,
+)
 
 DEFAULT_SWITCHING_GAIN = 40.0  # m/s^2
 DEFAULT_EPS = 0.05  # m/s
@@ -63,11 +96,136 @@ class SMCBSGains(Gains):
     eps: jnp.ndarray
 
 
+class _SlidingParameterisation(AbstractParameterisation):
+    """What both sliding mode families share: two raw columns for the linear poles, one for
+    the switching gain (``strict``: the fraction ``f`` of the effective gain), and with
+    ``tune_eps`` one for the tanh width."""
+
+    has_switching = True
+    linear_gains: ClassVar[str]  # the gains of the linear part, for the report
+    effective_gain: ClassVar[str]  # the linear gain with the boundary layer's slope added
+
+    @property
+    def columns(self):
+        base = self.base_columns
+        if self.strict:
+            base = base[:2] + ("f",)  # the switching gain follows from f, the effective gain and eps
+        if self.tune_eps:
+            base = base + ("eps",)
+        return base
+
+    def _eps(self, u, eps):
+        if self.tune_eps:
+            return self.eps_floor + jax.nn.softplus(u[:, self.columns.index("eps")])
+        eps = DEFAULT_EPS if eps is None else eps
+        return jnp.broadcast_to(jnp.asarray(eps, dtype=float), (2,))
+
+    def _raw_row(self, d, i, R):
+        row = self._pole_raw_row(d, i, R)
+        if self.tune_eps:
+            row.append(float(softplus_inv(max(d["eps"][i] - self.eps_floor, 1e-6))))
+        return row
+
+    @abc.abstractmethod
+    def _pole_raw_row(self, d, i, R) -> list:
+        """The raw row of axis ``i`` without the eps column. In strict mode gains whose
+        switching gain breaks the bound (the pole-placement defaults, gamma / eps = 800 1/s)
+        are first made feasible: the linear poles are kept (effective gain = linear gain)
+        and half of the effective gain goes to the switching term."""
+
+    def poles(self, gains, strict=None):
+        """Nominal poles; ``strict`` (default: the parameterisation's) counts gamma/eps (eta/eps)."""
+        strict = self.strict if strict is None else strict
+        if not strict:
+            return super().poles(gains)
+        d = gains.as_dict()
+        return {"nominal": np.stack([self._strict_poles(d, i) for i in range(2)])}
+
+    @abc.abstractmethod
+    def _strict_poles(self, d, i):
+        """The poles of axis ``i`` with the boundary layer's slope added to the linear gain."""
+
+
+class SMCParameterisation(_SlidingParameterisation):
+    """``smc``: ``lam`` and ``k`` each ``R unit(.)``; ``eta`` bounded (strict: from ``f``)."""
+
+    base_columns = ("lam", "k", "eta")
+    linear_gains = "lam and k"
+    effective_gain = "k + eta/eps"
+
+    def _gains(self, u, R, eps):
+        e = self._eps(u, eps)
+        lam, k = R * unit(u[:, 0]), R * unit(u[:, 1])
+        if self.strict:
+            f = (1.0 - DELTA) * jax.nn.sigmoid(u[:, 2])  # keeps the linear gain > 0
+            return SMCGains(lam=lam, k=(1.0 - f) * k, eta=f * k * e, eps=e)
+        return SMCGains(lam=lam, k=k, eta=self.switching_max * jax.nn.sigmoid(u[:, 2]), eps=e)
+
+    def _pole_raw_row(self, d, i, R):
+        lam, k, eta, e = d["lam"][i], d["k"][i], d["eta"][i], d["eps"][i]
+        keff = k + eta / e if self.strict else k
+        if self.strict and keff > R:
+            keff, f = k, 0.5
+        else:
+            f = (eta / e) / keff if keff > 0 else 0.5
+        row = [unit_inv(lam / R), unit_inv(min(keff / R, 1.0))]
+        return row + ([sig_inv(f / (1 - DELTA))] if self.strict else [sig_inv(eta / self.switching_max)])
+
+    def _strict_poles(self, d, i):
+        return np.array([-d["lam"][i], -(d["k"][i] + d["eta"][i] / d["eps"][i])], dtype=complex)
+
+
+class SMCBSParameterisation(_SlidingParameterisation):
+    """``smc-bs``: the split ``r = K / (K + beta)`` and the sum ``K + beta`` up to the disk's
+    bound at that split; ``gamma`` bounded (strict: from ``f``)."""
+
+    base_columns = ("r", "a", "gamma")
+    linear_gains = "K and beta"
+    effective_gain = "beta + gamma/eps"
+
+    def _gains(self, u, R, eps):
+        e = self._eps(u, eps)
+        r = DELTA + (1.0 - 2.0 * DELTA) * jax.nn.sigmoid(u[:, 0])
+        a = quad_sum_max(r, R) * unit(u[:, 1])
+        K, beta_lin = r * a, (1.0 - r) * a
+        if self.strict:
+            # (K, beta_eff) in the disk; K <= R as well (it can exceed R by up to 1/R when
+            # beta_eff is small), so that the linear part (K, beta < beta_eff) stays in it too
+            K = jnp.minimum(K, R)
+            f = (1.0 - DELTA) * jax.nn.sigmoid(u[:, 2])  # keeps the linear gain > 0
+            return SMCBSGains(k=K, beta=(1.0 - f) * beta_lin, gamma=f * beta_lin * e, eps=e)
+        return SMCBSGains(k=K, beta=beta_lin, gamma=self.switching_max * jax.nn.sigmoid(u[:, 2]), eps=e)
+
+    def _pole_raw_row(self, d, i, R):
+        K, beta, gamma, e = d["k"][i], d["beta"][i], d["gamma"][i], d["eps"][i]
+        beff = beta + gamma / e if self.strict else beta
+        if self.strict and not _smcbs_ok(K, beff, self.radius):
+            beff = beta
+            f = 0.5
+        else:
+            f = (gamma / e) / beff if beff > 0 else 0.5
+        a = K + beff
+        r = K / a
+        amax = float(quad_sum_max(r, R))
+        row = [sig_inv((r - DELTA) / (1 - 2 * DELTA)), unit_inv(min(a / amax, 1.0))]
+        return row + ([sig_inv(f / (1 - DELTA))] if self.strict else [sig_inv(gamma / self.switching_max)])
+
+    def _strict_poles(self, d, i):
+        return quadratic_roots(d["k"][i] + d["beta"][i] + d["gamma"][i] / d["eps"][i],
+                               d["k"][i] * (d["beta"][i] + d["gamma"][i] / d["eps"][i]) + 1.0)
+
+
+def _smcbs_ok(K, beta, R):
+    r = quadratic_roots(K + beta, K * beta + 1.0)
+    return bool(np.all(r.real < 0) and np.all(np.abs(r) <= R))
+
+
 class SMC(AbstractController):
     """``smc``: classical sliding mode on the nominal model."""
 
     name = "smc"
     gains_type = SMCGains
+    parameterisation = SMCParameterisation
 
     def law(self, k, meas, ref, state):
         g = k["g"]
@@ -91,6 +249,7 @@ class SMCBackstepping(AbstractController):
 
     name = "smc-bs"
     gains_type = SMCBSGains
+    parameterisation = SMCBSParameterisation
 
     def law(self, k, meas, ref, state):
         g = k["g"]

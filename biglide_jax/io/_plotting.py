@@ -11,7 +11,11 @@ from __future__ import annotations
 import numpy as np
 from matplotlib.figure import Figure
 
-COLORS = {"pid-joint": "C0", "pid-op": "C1", "ctc": "C2", "smc": "C3", "smc-bs": "C4"}
+from ..controllers import CONTROLLERS
+
+# one colour of matplotlib's cycle per registered controller, in registry order, so that a
+# controller added to the registry gets its own colour
+COLORS = {name: f"C{i}" for i, name in enumerate(CONTROLLERS)}
 
 
 def new_figure(figsize=(7, 4.5)) -> Figure:

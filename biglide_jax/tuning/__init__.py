@@ -2,12 +2,14 @@
 optimisers it is compared with.
 
 The names here are what scripts and tests use; the modules: options and problem
-(``_config``), objective (``_objective``), parameterisations (``_param``), optimiser loop
-and checkpoints (``_optimise``), evaluation against the baseline (``_evaluate``),
-black-box baselines (``_baselines``), figures and report (``_figures``, ``_report``), and
-:func:`run_tune`, which runs them in turn (``_tune``).
+(``_config``), objective (``_objective``), the controller's parameterisation (``_param``;
+the families themselves live beside their controllers), optimiser loop and checkpoints
+(``_optimise``), evaluation against the baseline (``_evaluate``), black-box baselines
+(``_baselines``), figures and report (``_figures``, ``_report``), and :func:`run_tune`,
+which runs them in turn (``_tune``).
 """
 
+from ..controllers import AbstractParameterisation
 from ..studies._tuned import targets, tuned_gains_from_dir
 from ._baselines import CMA_SIGMA0, RANDOM_BOX, cma_es, gradient, random_search
 from ._config import (
@@ -17,15 +19,16 @@ from ._config import (
 from ._evaluate import compare_blackbox, evaluate_result, write_gain_table
 from ._objective import AGGREGATIONS, NORMALISATIONS, Objective, Scenario, aggregate, parse_scenarios
 from ._optimise import CHECKPOINT, final_raw, measure_costs, optimise
-from ._param import FAMILIES, Parameterisation
+from ._param import FAMILIES, make_parameterisation
 from ._report import read_history, write_history, write_report
 from ._tune import run_tune
 
 __all__ = [
-    "AGGREGATIONS", "CHECKPOINT", "CMA_SIGMA0", "DEFAULT_B2", "DEFAULT_CHECKPOINT_EVERY", "DEFAULT_LR",
-    "DEFAULT_STEPS", "EXACT_DT", "FAMILIES", "GRAD_MODES", "NORMALISATIONS", "OPTIMIZERS", "Objective",
-    "Parameterisation", "Problem", "RANDOM_BOX", "SCHEDULES", "Scenario", "TuneConfig", "aggregate",
-    "build_problem", "cma_es", "compare_blackbox", "evaluate_result", "final_raw", "gradient",
-    "make_optimizer", "measure_costs", "optimise", "parse_scenarios", "random_search", "read_history",
-    "run_tune", "targets", "tuned_gains_from_dir", "write_gain_table", "write_history", "write_report",
+    "AGGREGATIONS", "AbstractParameterisation", "CHECKPOINT", "CMA_SIGMA0", "DEFAULT_B2",
+    "DEFAULT_CHECKPOINT_EVERY", "DEFAULT_LR", "DEFAULT_STEPS", "EXACT_DT", "FAMILIES", "GRAD_MODES",
+    "NORMALISATIONS", "OPTIMIZERS", "Objective", "Problem", "RANDOM_BOX", "SCHEDULES", "Scenario",
+    "TuneConfig", "aggregate", "build_problem", "cma_es", "compare_blackbox", "evaluate_result",
+    "final_raw", "gradient", "make_optimizer", "make_parameterisation", "measure_costs", "optimise",
+    "parse_scenarios", "random_search", "read_history", "run_tune", "targets", "tuned_gains_from_dir",
+    "write_gain_table", "write_history", "write_report",
 ]

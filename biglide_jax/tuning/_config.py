@@ -2,9 +2,9 @@
 
 :class:`TuneConfig` holds every option of ``biglide tune`` (the flags map one to one);
 :func:`build_problem` turns it into a :class:`Problem`: the objective of
-:mod:`._objective` over the scenario set, the pole-constrained parameterisation of
-:mod:`._param`, and the pole-placement start point; :func:`make_optimizer` the optax
-optimiser and learning-rate schedule.
+:mod:`._objective` over the scenario set, the controller's pole-constrained
+parameterisation (:func:`._param.make_parameterisation`), and the pole-placement start
+point; :func:`make_optimizer` the optax optimiser and learning-rate schedule.
 """
 
 from __future__ import annotations
@@ -19,8 +19,10 @@ import numpy as np
 import optax
 
 from .._errors import ConfigError
-from ..controllers import CONTROLLERS, DEFAULT_OMEGA, make_controller
-from ..controllers._smc import DEFAULT_EPS
+from ..controllers import (
+    CONTROLLERS, DEFAULT_EPS, DEFAULT_EPS_FLOOR, DEFAULT_OMEGA, DEFAULT_SWITCHING_MAX, AbstractParameterisation,
+    make_controller,
+)
 from ..model._params import paper_params
 from ..studies._simulate import FRICTIONS, MEASUREMENTS, PLANTS
 from ..trajectories._trajectories import paper_trajectory
@@ -29,7 +31,7 @@ from ._objective import (
     DEFAULT_SURVIVAL_WEIGHT, DEFAULT_TEMPERATURE, NORMALISATIONS, Objective, Scenario,
     parse_scenarios,
 )
-from ._param import DEFAULT_EPS_FLOOR, DEFAULT_SWITCHING_MAX, FAMILIES, Parameterisation
+from ._param import FAMILIES, make_parameterisation
 
 DEFAULT_STEPS = 200
 DEFAULT_LR = 0.3
@@ -140,7 +142,7 @@ class Problem:
     config: TuneConfig
     params: object
     scenarios: tuple
-    param: Parameterisation
+    param: AbstractParameterisation
     objective: Objective
     raw0: np.ndarray
     radius: float
@@ -175,21 +177,18 @@ def build_problem(config: TuneConfig, params=None, *, references=None) -> Proble
     radius = 0.5 * float(params.omega_r) if config.omega_max is None else float(config.omega_max)
     ctrl = make_controller(config.controller, params, "tanh")
     poses = tuple(sorted({tuple(np.asarray(paper_trajectory(s.trajectory).start).tolist()) for s in scen}))
-    param = Parameterisation(config.controller, ctrl, radius, strict=config.strict,
-                             tune_eps=config.tune_eps, eps_floor=config.eps_floor,
-                             switching_max=config.switching_max, poses=poses)
+    param = make_parameterisation(ctrl, radius, strict=config.strict, tune_eps=config.tune_eps,
+                                  eps_floor=config.eps_floor, switching_max=config.switching_max,
+                                  poses=poses)
     obj = Objective(config.controller, params, config.plant, scen, param,
                     measurement=config.measurement, friction=config.friction,
                     iae_weight=config.iae_weight, aggregation=config.objective,
                     temperature=config.temperature, cvar_alpha=config.cvar_alpha,
                     fail_penalty=config.fail_penalty, survival_weight=config.survival_weight,
                     normalise=config.normalise, omega=config.omega, references=references)
-    # Start at pole placement (for PID: a triple pole at each axis' lightest effective mass,
-    # the parameterisation's reference; retracted if infeasible at another pose); eps as set.
-    if config.controller.startswith("pid"):
-        g0 = param.gains(jnp.asarray(param.raw_from_gains(param.start_gains(config.omega))))
-    else:
-        g0 = ctrl.default_gains(config.omega, jnp.asarray(poses[0]))
+    # Start at pole placement (for a pose-dependent family at the parameterisation's reference
+    # pose, made feasible at every start pose); eps as set.
+    g0 = param.initial_gains(config.omega)
     if param.has_switching:
         g0 = g0.replace(eps=jnp.full(2, float(config.eps)))
     radius_ok = param.feasible(g0, strict=False)

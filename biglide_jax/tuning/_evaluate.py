@@ -51,16 +51,16 @@ def evaluate_result(problem: Problem, gains, out_dir, *, counter, log=None) -> d
     """Baseline against tuned per scenario, evaluated independently of the objective by
     ``biglide eval``'s code on ``DIR/gains.csv``: tanh (as tuned) and exact sign; capacities.
 
-    A PID baseline follows each start pose's effective mass (one gain set per trajectory),
+    A pose-dependent baseline (PID) follows each start pose's effective mass (one gain set per trajectory),
     which a gain table cannot express: it is evaluated with ``run_batch`` instead.
     """
     cfg, obj, params = problem.config, problem.objective, problem.params
     out = pathlib.Path(out_dir)
     ev = {}
     t0 = time.perf_counter()
-    pid = cfg.controller.startswith("pid")
+    per_pose = problem.param.pose_dependent
     rows = {"tuned": gains.as_dict()}
-    if not pid:
+    if not per_pose:
         rows = {"baseline": obj.baseline_gains[0].as_dict(), **rows}
     names = write_gain_table(out / "gains.csv", rows)
     signs = ["tanh"] + (["exact"] if cfg.exact_eval and problem.param.has_switching else [])
@@ -71,7 +71,7 @@ def evaluate_result(problem: Problem, gains, out_dir, *, counter, log=None) -> d
             log(f"exact-sign evaluation (fixed RK4 step {EXACT_DT:g} s)")
         res, n = _eval_rows(problem, out / "gains.csv", names, sign=sign, solver=sol)
         counter[0] += n
-        if pid:
+        if per_pose:
             res["baseline"] = obj.evaluate(obj.baseline_gains, sign=sign, solver=sol)
         ev[sign] = dict(baseline=res["baseline"], tuned=res["tuned"])
     ev["eval_s"] = time.perf_counter() - t0

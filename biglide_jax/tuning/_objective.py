@@ -176,8 +176,8 @@ class Objective:
     """The objective of one controller on one plant over a scenario set.
 
     Build it once (it compiles on first use); ``value``/``value_and_grad`` take the raw
-    parameters of a :class:`~biglide_jax.tuning._param.Parameterisation` and the fixed
-    tanh width ``eps``.
+    parameters of an :class:`~biglide_jax.controllers.AbstractParameterisation` and the
+    fixed tanh width ``eps``.
     """
 
     def __init__(self, controller: str, params, plant: str, scenarios, param, *,

@@ -126,8 +126,8 @@ def write_report(path, problem: Problem, result: dict):
         "## Result",
         "",
         f"- Baseline (pole placement): {_gains_line(bl)}"
-        + (" (at the first start pose; PID gains follow each start pose's effective mass)"
-           if cfg.controller.startswith("pid") else ""),
+        + (" (at the first start pose; the gains follow each start pose's effective mass)"
+           if problem.param.pose_dependent else ""),
         f"- Tuned: {_gains_line(tu)}",
         f"- Objective: baseline {result['baseline_objective']:.6g}, tuned {result['objective']:.6g}.",
         "",
@@ -146,9 +146,9 @@ def write_report(path, problem: Problem, result: dict):
                          f"{'yes' if ok else 'no'} |")
     if problem.param.has_switching:
         lines += ["",
-                  "`linear`: the poles of the linear part (K and beta for smc-bs, lam and k for smc), "
+                  f"`linear`: the poles of the linear part ({problem.param.linear_gains}), "
                   "the paper's definition and the default constraint. `strict`: the same with the "
-                  "boundary layer's slope near S = 0 added (beta + gamma/eps, k + eta/eps); the "
+                  f"boundary layer's slope near S = 0 added ({problem.param.effective_gain}); the "
                   "exact sign has an infinite slope there."]
     for sign in ("tanh", "exact"):
         if sign not in ev:
@@ -173,8 +173,8 @@ def write_report(path, problem: Problem, result: dict):
               "Evaluated independently of the objective by `biglide eval`'s code (`biglide_jax.evaluate`) on "
               f"`gains.csv` with the tanh sign as tuned; to repeat: `biglide eval --controller {cfg.controller} "
               f"--gains {result['out']}/gains.csv --plant {cfg.plant} --out eval.csv`"
-              + (" (gain_id 0 the baseline, 1 the tuned gains)." if not cfg.controller.startswith("pid")
-                 else " (gain_id 0 the tuned gains; the PID baseline, one gain set per start pose, runs "
+              + (" (gain_id 0 the baseline, 1 the tuned gains)." if not problem.param.pose_dependent
+                 else " (gain_id 0 the tuned gains; the baseline, one gain set per start pose, runs "
                       "through `run_batch`).")
               + " Payload capacity: the batched trisection of `biglide reproduce` with these gains.", "",
               "| target | value | met |", "|---|---|---|",

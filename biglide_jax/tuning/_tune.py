@@ -3,9 +3,9 @@ r"""Gradient-based gain tuning under the pole constraint ``|p| <= omega_r / 2``:
 The gains of one controller are tuned for a scenario set (default T1-T4 x dm in
 {0, 0.816}) by an optax optimiser (Adam with a cosine schedule by default) on the
 objective of :mod:`._objective`, with the gradient taken through the whole closed loop
-(diffrax, forward or reverse mode) and the gains produced by a parameterisation of
-:mod:`._param` that keeps every nominal pole inside ``{Re p < 0, |p| <= R}`` by
-construction, so every step is feasible.
+(diffrax, forward or reverse mode) and the gains produced by the controller's
+parameterisation (:func:`._param.make_parameterisation`), which keeps every nominal pole
+inside ``{Re p < 0, |p| <= R}`` by construction, so every step is feasible.
 
 ``run_tune(config, out_dir)`` writes
 
@@ -30,9 +30,6 @@ from __future__ import annotations
 import json
 import pathlib
 import time
-
-import jax.numpy as jnp
-import numpy as np
 
 from ..io._json import jsonable as _clean
 from ._config import TuneConfig, build_problem
@@ -73,15 +70,8 @@ def run_tune(config: TuneConfig, out_dir, *, params=None, resume=True, progress=
     rollouts = obj.rollouts + counter[0]
     base_g = obj.baseline_gains[0]
     par = problem.param
-    if config.controller.startswith("pid"):
-        base_lin = {}
-        for P in par.poses:
-            g = obj.ctrl.default_gains(config.omega, jnp.asarray(P))
-            base_lin[f"start ({P[0]:g}, {P[1]:g})"] = np.asarray(obj.ctrl.poles(g, jnp.asarray(P)))
-    else:
-        base_lin = par.poles(base_g, strict=False)
     poles_all = {
-        "baseline": dict(linear=base_lin,
+        "baseline": dict(linear=par.baseline_poles(config.omega),
                          strict=par.poles(base_g, strict=True) if par.has_switching else None),
         "tuned": dict(linear=par.poles(gains, strict=False),
                       strict=par.poles(gains, strict=True) if par.has_switching else None),
@@ -95,7 +85,7 @@ def run_tune(config: TuneConfig, out_dir, *, params=None, resume=True, progress=
         controller=config.controller, plant=config.plant, measurement=config.measurement,
         out=str(out), gains=gains_d, baseline_gains=base_g.as_dict(),
         baseline_gains_per_scenario=[g.as_dict() for g in obj.baseline_gains]
-        if config.controller.startswith("pid") else None,
+        if par.pose_dependent else None,
         objective=tuned_val, baseline_objective=base_val,
         scenario_costs=dict(zip([s.label for s in problem.scenarios], map(float, tuned_J))),
         baseline_scenario_costs=dict(zip([s.label for s in problem.scenarios], map(float, base_J))),
