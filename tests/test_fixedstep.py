@@ -108,10 +108,10 @@ def _vmap_rollout(plant, ctrl, gains, traj, axes, solver, start="equilibrium"):
     return jax.tree.map(np.asarray, eqx.filter_jit(run)(ctrl, plant, gains, traj))
 
 
-def _assert_same(got, want, rtol=1e-9):
+def _assert_same(got, want, rtol=1e-9, t_atol=0.0):
     got = jax.tree.map(np.asarray, got)
     np.testing.assert_array_equal(got.failure, want.failure)
-    np.testing.assert_allclose(got.t_end, want.t_end, rtol=1e-12)
+    np.testing.assert_allclose(got.t_end, want.t_end, rtol=1e-12, atol=t_atol)
     np.testing.assert_allclose(got.state0, want.state0, rtol=0, atol=1e-14)
     for key in ("iae", "isv", "final_state"):
         a, b = getattr(got, key), getattr(want, key)
@@ -149,7 +149,11 @@ def test_batched_over_plants_and_trajectories_rk4():
 
 def test_failing_member_is_flagged_like_rollout():
     """ctc with the paper's payload from rest falls into the low singularity; the stable
-    member next to it is untouched, and the failure time is the step's end."""
+    member next to it is untouched. Both drivers locate the failure at the crossing, each
+    on its own interpolant (the fixed-step one on the step's cubic Hermite, diffrax's by a
+    root-find on its dense output backwards from the step's end): they agree to 1e-9 s,
+    and the criteria until failure to 1e-4 (the part of the last step before the crossing
+    is integrated by each driver's own method)."""
     plants = bj.stack([bj.RigidPlant(PARAMS, dm) for dm in (0.0, 0.816)])
     ctrl = bj.make_controller("ctc", PARAMS)
     traj = bj.paper_trajectory("T1", horizon=0.6)
@@ -158,7 +162,12 @@ def test_failing_member_is_flagged_like_rollout():
                                              solver=FIXED, start="rest")
     want = _vmap_rollout(plants, ctrl, g, traj, (0, None, None), FIXED, start="rest")
     assert want.failure[0] == 0 and want.failure[1] != 0
-    _assert_same(got, want)
+    got = jax.tree.map(np.asarray, got)
+    _assert_same(jax.tree.map(lambda a: a[:1], got), jax.tree.map(lambda a: a[:1], want))
+    np.testing.assert_array_equal(got.failure, want.failure)
+    np.testing.assert_allclose(got.t_end[1], want.t_end[1], rtol=0, atol=1e-9)
+    for key in ("iae", "isv"):
+        np.testing.assert_allclose(getattr(got, key)[1], getattr(want, key)[1], rtol=1e-4, err_msg=key)
 
 
 def test_partial_last_step_and_max_steps():

@@ -24,6 +24,10 @@ same formulas give the elastic plant's linkage with :math:`m_i - m_a` in place o
 :math:`m_i` and :math:`m + \Delta m` in place of :math:`m`.
 
 ``M`` is not symmetric: :math:`J^T M` is the symmetric operational-space inertia.
+
+The mass numbers of one use of the model are computed once (:func:`linkage`); the
+``*_rows`` functions are the core, on components of any batch shape
+(``biglide_jax._rows``), and the others take and return user-layout arrays ``(..., 2)``.
 """
 
 from __future__ import annotations

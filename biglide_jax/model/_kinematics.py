@@ -16,6 +16,9 @@ Singularities: low at :math:`y = 0` (struts aligned), high at :math:`y = a` (str
 superposed, :math:`C = 0`). Inside jitted code these functions never produce NaN: they
 clip to a tiny distance from the singularity, and :func:`pose_flags` says where the pose
 is; outside jit, :func:`check_pose` raises :class:`WorkspaceError`.
+
+The ``*_rows`` functions and :func:`strut` are the core, on components of any batch shape
+(``biglide_jax._rows``); the others take and return user-layout arrays ``(..., 2)``.
 """
 
 from __future__ import annotations

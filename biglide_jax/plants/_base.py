@@ -16,7 +16,7 @@ from typing import Any, ClassVar, NamedTuple
 import equinox as eqx
 import jax.numpy as jnp
 
-from .._failure import FLAG_NONFINITE
+from .._failure import FLAG_HIGH, FLAG_LOW, FLAG_NONFINITE, FLAG_STROKE
 from .._rows import pair, rows, stack_rows, unpair
 from ..model._kinematics import pose_flags_rows
 from ..model._params import Params
@@ -91,6 +91,31 @@ class AbstractPlant(eqx.Module):
     @abc.abstractmethod
     def carts(self, k, x):
         """The cart (actuator) positions, for the stroke check."""
+
+    def margin(self, k, x):
+        """The signed distance (m) to the nearest failure limit: positive inside the
+        workspace and the stroke, zero on a limit, negative past it; ``-1`` for a state that
+        is not finite. Its zero crossing is where a rollout fails, which both drivers locate
+        (diffrax's event root-find, the fixed-step driver's interpolant)."""
+        lim = k["limits"]
+        y, q = self.pose(k, x)[1], self.carts(k, x)
+        m = jnp.minimum(jnp.minimum(y - lim.y_min, lim.y_top - y),
+                        jnp.minimum(lim.stroke - jnp.abs(q[0]), lim.stroke - jnp.abs(q[1])))
+        finite = jnp.isfinite(x[0])
+        for v in x[1:]:
+            finite = finite & jnp.isfinite(v)
+        return jnp.where(finite, m, -1.0)
+
+    def nearest_limit(self, k, x):
+        """The failure bit of the limit nearest to ``x`` (the one a rollout whose failure
+        was located at the crossing, with ``margin`` about zero, has reached)."""
+        lim = k["limits"]
+        y, q = self.pose(k, x)[1], self.carts(k, x)
+        stroke = jnp.minimum(lim.stroke - jnp.abs(q[0]), lim.stroke - jnp.abs(q[1]))
+        low, high = y - lim.y_min, lim.y_top - y
+        bit = jnp.where((low <= high) & (low <= stroke), FLAG_LOW,
+                        jnp.where(high <= stroke, FLAG_HIGH, FLAG_STROKE))
+        return jnp.where(self.margin(k, x) == -1.0, FLAG_NONFINITE, bit).astype(jnp.int32)
 
     def flags(self, k, x):
         """Integer failure bits of a state (0: fine): workspace, stroke, non-finite."""

@@ -18,12 +18,15 @@ def _normal4(key, i):
     """Four standard normal draws per member from ``fold_in(key, i)``, as four rows.
 
     ``key`` is one PRNG key (shape (2,)) or, in the fixed-step batch driver, one per
-    member (shape (B, 2)); ``i`` broadcasts against the members."""
-    if key.ndim == 1:
+    member (shape (B, 2)); ``i`` (the noise sample's index) broadcasts against the members
+    (a per-member time gives one index per member)."""
+    if key.ndim == 1 and jnp.ndim(i) == 0:
         return rows(jax.random.normal(jax.random.fold_in(key, i), (4,)))
-    i = jnp.broadcast_to(i, key.shape[:-1])
-    draws = jax.vmap(lambda k, j: jax.random.normal(jax.random.fold_in(k, j), (4,)))(key, i)
-    return rows(draws.T)
+    shape = jnp.broadcast_shapes(key.shape[:-1], jnp.shape(i))
+    keys = jnp.broadcast_to(key, shape + key.shape[-1:]).reshape(-1, key.shape[-1])
+    draws = jax.vmap(lambda k, j: jax.random.normal(jax.random.fold_in(k, j), (4,)))(
+        keys, jnp.broadcast_to(i, shape).reshape(-1))
+    return rows(draws.T.reshape((4,) + shape))
 
 
 class SensedPlant(AbstractPlant):
@@ -77,6 +80,12 @@ class SensedPlant(AbstractPlant):
 
     def flags(self, k, x):
         return self.inner.flags(k["inner"], x)
+
+    def margin(self, k, x):
+        return self.inner.margin(k["inner"], x)
+
+    def nearest_limit(self, k, x):
+        return self.inner.nearest_limit(k["inner"], x)
 
     def rest_state(self, P0):
         return self.inner.rest_state(P0)

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import diffrax
 import equinox as eqx
+import equinox.internal as eqxi
 import jax
 import jax.numpy as jnp
 import optimistix as optx
@@ -177,11 +178,53 @@ def initial_state(plant, controller, gains, P0, start: str):
     raise ConfigError(f"unknown start {start!r}; allowed: {', '.join(STARTS)}")
 
 
-def _event(plant):
-    def cond_fn(t, y, args, **kwargs):
-        return plant.failure_flags(y[0]) != 0
+# The failure time is located at the crossing of the limit, not at the end of the step
+# that crossed it (at a step end the criteria until failure include the part of the step
+# past the limit: 8 % of ISV in a measured case). The forward solve stops at the end of
+# that step, exactly as before; a short solve backwards from there, with a root-finding
+# event (Newton on the dense output), finds the crossing. Root-finding in the forward
+# solve itself would re-interpolate the final state of every member of a vmapped batch
+# in which one member fails, and so change the others in their last bits.
+_EVENT_ROOT = optx.Newton(rtol=1e-10, atol=1e-12)
+_BACK_SPAN = 0.05  # s: how far back the crossing is looked for (a step is shorter)
+_BACK_STEPS = 4096
 
-    return diffrax.Event(cond_fn)
+
+def _margin_fn(plant):
+    def margin(t, y, args, **kwargs):
+        return plant.margin(plant.prepare(), rows(y[0]))
+
+    return margin
+
+
+def _event(plant):
+    return diffrax.Event(_margin_fn(plant), direction=False)
+
+
+def _finish(plant, term, sol, args, t_floor, cfg, sub=None):
+    """The final state, time and failure bits of a solve (its ``SaveAt`` sub ``sub``, when
+    it has several), with a failure located at the crossing of the limit (see above)."""
+    ys, ts = (sol.ys, sol.ts) if sub is None else (sol.ys[sub], sol.ts[sub])
+    y1 = jax.tree.map(lambda leaf: leaf[-1], ys)
+    t1 = ts[-1]
+    fired = jnp.asarray(sol.event_mask) & (plant.failure_flags(y1[0]) != 0)
+
+    def back():
+        # going back from outside the limit, the margin crosses zero upwards
+        b = diffrax.diffeqsolve(
+            term, diffrax.Tsit5(), t1, jnp.maximum(t1 - _BACK_SPAN, t_floor), -1e-5, y1,
+            args=args, saveat=diffrax.SaveAt(t1=True),
+            stepsize_controller=diffrax.PIDController(rtol=1e-10, atol=1e-13),
+            adjoint=cfg.make_adjoint(), max_steps=_BACK_STEPS, throw=False,
+            event=diffrax.Event(_margin_fn(plant), root_finder=_EVENT_ROOT, direction=True))
+        found = fired & jnp.asarray(b.event_mask)
+        y = jax.tree.map(lambda a, l: jnp.where(found, l[-1], a), y1, b.ys)
+        return y, jnp.where(found, b.ts[-1], t1)
+
+    y, t = jax.lax.cond(eqxi.unvmap_any(fired), back, lambda: (y1, t1))
+    k = plant.prepare()
+    at_limit = jnp.where(fired, plant.nearest_limit(k, rows(y[0])), 0).astype(jnp.int32)
+    return y, t, plant.flags(k, rows(y[0])) | at_limit | _solver_flag(sol.result)
 
 
 def _solve(term, y0, t0, t1, args, cfg: SolverConfig, event, saveat):
@@ -229,10 +272,9 @@ def _continuous(loop, x0, c0, flag0, T, cfg, n_save):
     else:
         saveat = diffrax.SaveAt(t1=True)
     sol = _solve(term, y0, 0.0, T, k, cfg, _event(loop.plant), saveat)
-    final = sol.ys[0] if n_save > 0 else sol.ys
-    xT, _, cost = (leaf[-1] for leaf in final)
-    t_end = (sol.ts[0] if n_save > 0 else sol.ts)[-1]
-    flags = flag0 | loop.plant.failure_flags(xT) | _solver_flag(sol.result)
+    (xT, _, cost), t_end, flags = _finish(loop.plant, term, sol, k, 0.0, cfg,
+                                          0 if n_save > 0 else None)
+    flags = flag0 | flags
     extra = {}
     if n_save > 0:
         P, P_ref, F, _ = sol.ys[1]
@@ -255,13 +297,11 @@ def _sampled(loop, x0, c0, flag0, T, rate, cfg, n_save):
         t0 = i * h
         ref, F, dc = loop.outputs(k, t0, rows(x), rows(c))
         sol = _solve(term, (x, cost), t0, t0 + h, (k, F), cfg, event, diffrax.SaveAt(t1=True))
-        x1, cost1 = (leaf[-1] for leaf in sol.ys)
-        new = loop.plant.failure_flags(x1) | _solver_flag(sol.result)
+        (x1, cost1), t1, new = _finish(loop.plant, term, sol, (k, F), t0, cfg)
         alive = flags == 0
         keep = lambda a, b: jnp.where(alive, a, b)
         c1 = c + h * stack_rows(dc) if dc else c
-        carry = (keep(x1, x), keep(c1, c), keep(cost1, cost), keep(new, flags),
-                 keep(sol.ts[-1], t_end))
+        carry = (keep(x1, x), keep(c1, c), keep(cost1, cost), keep(new, flags), keep(t1, t_end))
         samples = (t0, loop.plant.end_effector(x), stack_rows(ref.P), stack_rows(F))
         return carry, tuple(jnp.where(alive, v, jnp.inf) for v in samples)
 

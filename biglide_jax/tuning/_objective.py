@@ -66,6 +66,7 @@ from ..sim._closedloop import SolverConfig, rollout
 from ..controllers import DEFAULT_OMEGA, make_controller
 from .._errors import ConfigError
 from .._failure import FLAG_HIGH, FLAG_LOW, FLAG_STROKE
+from .._rows import rows
 from ..studies._simulate import make_plant
 from ..trajectories._trajectories import PAPER_TRAJECTORIES, paper_trajectory
 
@@ -150,21 +151,12 @@ def aggregate(J, kind: str, *, temperature=DEFAULT_TEMPERATURE, alpha=DEFAULT_CV
     raise ConfigError(f"unknown objective {kind!r}; allowed: {', '.join(AGGREGATIONS)}")
 
 
-def _margin(plant, x):
-    """Smallest workspace / stroke margin of a state (m); negative past a limit."""
-    p = plant.params
-    P = plant.end_effector(x)
-    q = plant.actuator_positions(x)
-    return jnp.min(jnp.stack([P[1] - p.y_min, p.a - p.y_margin - P[1],
-                              p.stroke - jnp.abs(q[0]), p.stroke - jnp.abs(q[1])]))
-
-
 def failure_time(plant, r):
     """``t*``: the failure time with the implicit-function gradient (see module doc)."""
     x = r.final_state
     n = plant.n_pos
     v = jnp.concatenate([x[n:], jnp.zeros(n)])  # d(positions)/dt = velocities
-    m, mdot = jax.jvp(lambda z: _margin(plant, z), (x,), (v,))
+    m, mdot = jax.jvp(lambda z: plant.margin(plant.prepare(), rows(z)), (x,), (v,))
     mdot = jax.lax.stop_gradient(jnp.minimum(mdot, -_MDOT_MIN))
     m = jnp.where(jnp.isfinite(m), m, 0.0)
     geometric = (r.failure & (FLAG_LOW | FLAG_HIGH | FLAG_STROKE)) != 0
