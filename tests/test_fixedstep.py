@@ -163,8 +163,11 @@ def test_failing_member_is_flagged_like_rollout():
     want = _vmap_rollout(plants, ctrl, g, traj, (0, None, None), FIXED, start="rest")
     assert want.failure[0] == 0 and want.failure[1] != 0
     got = jax.tree.map(np.asarray, got)
-    _assert_same(jax.tree.map(lambda a: a[:1], got), jax.tree.map(lambda a: a[:1], want))
     np.testing.assert_array_equal(got.failure, want.failure)
+    assert got.t_end[0] == want.t_end[0]
+    for key in ("iae", "isv", "final_state"):  # the stable member, as _assert_same does
+        a, b = getattr(got, key), getattr(want, key)
+        np.testing.assert_allclose(a[0], b[0], rtol=1e-9, atol=1e-9 * np.max(np.abs(b)), err_msg=key)
     np.testing.assert_allclose(got.t_end[1], want.t_end[1], rtol=0, atol=1e-9)
     for key in ("iae", "isv"):
         np.testing.assert_allclose(getattr(got, key)[1], getattr(want, key)[1], rtol=1e-4, err_msg=key)
