@@ -39,6 +39,11 @@ from .sim import (
     initial_state, linearised_eigenvalues, rollout, run_batch, run_stacked, stack,
     vmapped_rollout,
 )
+from .analysis import LinearModels, linearize, margins as loop_margins
+from .io._animate import animate, load_series
+from .io._bode import bode_figure
+from .io._plotting import FIGURE_FORMATS
+from .studies._bode import BodeResult, bode
 from .studies._simulate import PLANTS, SimResult, make_gains, make_plant, make_trajectory, simulate
 from .studies._eval import GainTable, evaluate, parse_gain_table, read_table as read_gain_table
 from .studies._sweep import DEFAULT_CONFIG as SWEEP_DEFAULTS, load_config as load_sweep_config, run_sweep

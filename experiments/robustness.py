@@ -35,9 +35,8 @@ def main(argv=None):
     rows = []
     for c in bj.CONTROLLERS:
         d = out / c
-        summary = bj.run_sweep(c, d, samples=args.samples, seed=args.seed, params=params,
-                            config={"plant": args.plant})
-        res = pd.read_parquet(d / "results.parquet")
+        res = bj.run_sweep(c, d, samples=args.samples, seed=args.seed, params=params,
+                           config={"plant": args.plant})
         for t, g in res.groupby("trajectory"):
             st = g[g["stable"]]
             iae = (st["iae_x"] + st["iae_y"]).to_numpy()
@@ -45,7 +44,7 @@ def main(argv=None):
                              iae_q05=np.quantile(iae, 0.05) if len(iae) else np.nan,
                              iae_q50=np.quantile(iae, 0.5) if len(iae) else np.nan,
                              iae_q95=np.quantile(iae, 0.95) if len(iae) else np.nan))
-        print(f"{c}: failure rate {summary['failure_rate']:.3f}")
+        print(f"{c}: failure rate {res.attrs['failure_rate']:.3f}")
     table = pd.DataFrame(rows)
     table.to_csv(out / "comparison.csv", index=False)
     fig = new_figure(figsize=(12, 4.5))

@@ -30,7 +30,7 @@ def test_eval_equals_simulate(plant):
     table = parse_gain_table(_gain_frame(), "smc-bs")
     # Payloads make the criteria meaningful (at dm = 0 the loop is exact and IAE is rounding noise).
     res = evaluate("smc-bs", table, trajectories=("T1", "T4"), dms=(0.3, 0.6), plant=plant, lanes=64)
-    rows = res["rows"]
+    rows = res.to_dict("records")
     assert len(rows) == 3 * 2 * 2
     for row in rows:
         g = {"k": row["k_x"], "beta": row["beta_x"], "gamma": [row["gamma_x"], row["gamma_y"]],
@@ -96,7 +96,8 @@ def test_sweep_seed_determinism_across_chunk_sizes(tmp_path):
     ra = pd.read_parquet(tmp_path / "a" / "results.parquet")
     rb = pd.read_parquet(tmp_path / "b" / "results.parquet")
     pd.testing.assert_frame_equal(ra, rb, check_exact=True)
-    assert a["failure_rate"] == b["failure_rate"]
+    assert a.attrs["failure_rate"] == b.attrs["failure_rate"]
+    pd.testing.assert_frame_equal(a, ra, check_exact=True)
     c = run_sweep("ctc", tmp_path / "c", samples=7, seed=6, config={**cfg, "chunk": 3}, progress=False)
     rc = pd.read_parquet(tmp_path / "c" / "results.parquet")
     assert not np.allclose(rc["dm"], ra["dm"])
@@ -177,7 +178,7 @@ SHARD_SCRIPT = textwrap.dedent("""
                           "ki": [1000.0, 400.0, 2000.0, 700.0, 1500.0]})
     res = evaluate("ctc", parse_gain_table(frame, "ctc"), trajectories=("T1", "T2", "T3"),
                    dms=(0.0, 0.4), params=p, lanes=4)
-    print(json.dumps({"devices": len(jax.devices()), "rows": res["rows"]}))
+    print(json.dumps({"devices": len(jax.devices()), "rows": res.to_dict("records")}))
 """)
 
 

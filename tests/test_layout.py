@@ -3,8 +3,8 @@
 Layers, lowest first; a module imports only from its own layer or lower ones, and the
 package's ``__init__.py`` (the public API) sits above them all::
 
-    _errors, _failure, _rows < model < plants = trajectories < controllers < sim < io
-    < studies < tuning < cli
+    _errors, _failure, _rows < model < plants = trajectories < controllers < sim < analysis
+    < io < studies < tuning < cli
 
 Every import counts, those inside functions included. Each check returns the list of
 problems it found, so that a failure names the module, the line and the import, and
@@ -32,10 +32,11 @@ LAYERS = {
     "plants": 2, "trajectories": 2,
     "controllers": 3,
     "sim": 4,
-    "io": 5,
-    "studies": 6,
-    "tuning": 7,
-    "cli": 8,
+    "analysis": 5,
+    "io": 6,
+    "studies": 7,
+    "tuning": 8,
+    "cli": 9,
 }
 TOP = max(LAYERS.values()) + 1  # the package's __init__.py
 MAX_LINES = 600
@@ -55,6 +56,8 @@ GUARDED_IMPORTS = {
     ("biglide_jax.studies._sweep", "tomli"): "its backport on Python 3.10, a dependency there",
     ("biglide_jax.tuning._baselines", "cma"): "optional at run time: without it biglide tune "
                                               "reports CMA-ES as n/a",
+    ("biglide_jax.io._animate", "imageio_ffmpeg"): "optional (the `video` extra): the ffmpeg binary "
+                                                  "MP4 needs; GIF is written without it",
 }
 
 # The package starts no process and builds no native code: that is the benchmark harness's
@@ -304,7 +307,7 @@ def test_checks_catch_violations(tmp_path):
     found = {c.__name__: "\n".join(c(mods, imports)) for c in CHECKS}
     assert "biglide_jax/extra.py: no layer" in found["unlayered"]
     assert ("model/_params.py:1 `from ..cli import _args`: biglide_jax.model._params (layer 1) "
-            "imports biglide_jax.cli._args of a higher layer (8)") in found["upward_imports"]
+            "imports biglide_jax.cli._args of a higher layer (9)") in found["upward_imports"]
     assert "biglide_jax.cli._args -> biglide_jax.model._params" in found["import_cycles"]
     assert "model/_params.py:1 `from ..cli import _args`" in found["import_cycles"]
     assert f"biglide_jax/extra.py: {MAX_LINES + 1} lines" in found["long_modules"]

@@ -334,7 +334,7 @@ def test_reproduce_adds_tuned_controllers(tmp_path):
     tu.write_gain_table(tmp_path / "gains.csv", {"tuned": gains})
     table = bj.parse_gain_table(bj.read_gain_table(tmp_path / "gains.csv"), "smc-bs")
     ev = bj.evaluate("smc-bs", table, trajectories=trajs, dms=dms, params=p, plant="rigid")
-    by = {(r["trajectory"], r["dm"]): r for r in ev["rows"]}
+    by = {(r["trajectory"], r["dm"]): r for r in ev.to_dict("records")}
     for r in rows:
         np.testing.assert_allclose(r["iae_x"], by[(r["trajectory"], r["dm"])]["iae_x"], rtol=1e-9)
     base, _ = rp.study(p, "rigid", ["smc-bs"], trajs, dms)

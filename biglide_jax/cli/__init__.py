@@ -1,7 +1,7 @@
 """The ``biglide`` command: a thin layer that parses, validates, calls the library, prints.
 
-One module per command (``_params``, ``_modes``, ``_simulate``, ``_eval``, ``_sweep``,
-``_reproduce``, ``_tune``), each with ``add_parser(sub, parents)`` and its ``cmd_*``
+One module per command (``_params``, ``_modes``, ``_bode``, ``_simulate``, ``_animate``,
+``_eval``, ``_sweep``, ``_reproduce``, ``_tune``), each with ``add_parser(sub, parents)`` and its ``cmd_*``
 function; the argument types and the option blocks they share are in ``_args``.
 Every library error (bad parameter, pose, gain, name) becomes a one-line message on
 stderr and exit code 2; no traceback.
@@ -13,10 +13,10 @@ import argparse
 import sys
 
 from .._errors import BiglideError
-from . import _eval, _modes, _params, _reproduce, _simulate, _sweep, _tune
+from . import _animate, _bode, _eval, _modes, _params, _reproduce, _simulate, _sweep, _tune
 from ._args import params_parent
 
-COMMANDS = (_params, _modes, _simulate, _eval, _sweep, _reproduce, _tune)
+COMMANDS = (_params, _modes, _bode, _simulate, _animate, _eval, _sweep, _reproduce, _tune)
 
 
 def build_parser() -> argparse.ArgumentParser:

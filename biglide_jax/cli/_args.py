@@ -16,6 +16,7 @@ import pathlib
 from .._errors import GainError
 from ..controllers import CONTROLLERS, SIGN_MODES, controller_class
 from ..io._json import jsonable
+from ..io._plotting import FIGURE_FORMATS
 from ..model._params import load_params, paper_params
 from ..sim._closedloop import SOLVERS, STARTS
 from ..studies._simulate import FRICTIONS, MEASUREMENTS, PLANTS
@@ -141,3 +142,9 @@ def add_json_option(sp, help: str = "last stdout line: one JSON object"):
 
 def add_progress_option(sp):
     sp.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def add_format_option(sp):
+    """``--format png|pdf|svg``: the format of the command's figures."""
+    sp.add_argument("--format", dest="fig_format", choices=list(FIGURE_FORMATS),
+                    help="figure format (default: the figure file's suffix, else png)")

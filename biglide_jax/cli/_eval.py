@@ -48,10 +48,10 @@ def _check_out(path) -> pathlib.Path:
     return path
 
 
-def write_table(rows, path):
-    """Result rows as .csv or .parquet, by the suffix of ``path``."""
+def write_table(frame, path):
+    """A result table (DataFrame or rows) as .csv or .parquet, by the suffix of ``path``."""
     path = _check_out(path)
-    frame = pd.DataFrame(rows)
+    frame = pd.DataFrame(frame)
     if path.suffix.lower() == ".parquet":
         frame.to_parquet(path, index=False)
     else:
@@ -74,9 +74,9 @@ def cmd_eval(args) -> int:
     res = evaluate(args.controller, table, trajectories=trajs, dms=dms, params=p, plant=args.plant,
                    measurement=args.measure, sign=args.sign, lanes=args.lanes, progress=bar)
     bar.close()
-    write_table(res["rows"], args.out)
-    stable = sum(r["stable"] for r in res["rows"])
-    print(f"wrote {len(res['rows'])} rows to {args.out} ({res['rollouts']} rollouts, {stable} stable, "
-          f"{int((~table.valid).sum())} gain rows skipped) in {res['seconds']:.1f} s; "
-          f"marginal throughput {res['marginal_rollouts_per_s']:.0f} rollouts/s")
+    write_table(res, args.out)
+    info = res.attrs
+    print(f"wrote {len(res)} rows to {args.out} ({info['rollouts']} rollouts, {int(res['stable'].sum())} "
+          f"stable, {int((~table.valid).sum())} gain rows skipped) in {info['seconds']:.1f} s; "
+          f"marginal throughput {info['marginal_rollouts_per_s']:.0f} rollouts/s")
     return 0

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..io._plotting import new_figure
+from ..io._plotting import figure_path, new_figure, save_figure
 from ..plants._modes import lower_mode_damping_ratio, mode_map, modes
-from ._args import EPILOG_POSE, add_dm_option, add_json_option, json_line, load_params_arg, pair
+from ._args import (
+    EPILOG_POSE, add_dm_option, add_format_option, add_json_option, json_line, load_params_arg, pair,
+)
 
 MAP_X = np.linspace(-0.04, 0.04, 5)
 MAP_Y = np.array([0.015, 0.02, 0.025, 0.03, 0.04, 0.05, 0.06, 0.065])
@@ -19,7 +21,8 @@ def add_parser(sub, parents):
     sp.add_argument("--pose", type=pair, metavar="X,Y", help="pose in metres (default: the reference pose)")
     add_dm_option(sp, default=None)
     sp.add_argument("--map", action="store_true", help="also print the lower mode over y and payload")
-    sp.add_argument("--map-plot", metavar="FILE.png", help="write a figure of the modes over y and payload")
+    sp.add_argument("--map-plot", metavar="FILE", help="write a figure of the modes over y and payload")
+    add_format_option(sp)
     add_json_option(sp)
     sp.set_defaults(func=cmd_modes)
     return sp
@@ -37,14 +40,15 @@ def _map_figure(p, grid, dms, path):
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path)
 
 
 def cmd_modes(args) -> int:
     p = load_params_arg(args)
     pose = args.pose if args.pose is not None else [float(p.x_ref), float(p.y_ref)]
     m = modes(p, pose, args.dm if args.dm is not None else 0.0)
-    if args.map or args.map_plot:
+    map_plot = figure_path(args.map_plot, args.fig_format) if args.map_plot else None
+    if args.map or map_plot:
         dms = [0.0, 0.2, 0.4, float(p.dm_paper)]
         grid = mode_map(p, MAP_X, MAP_Y, dms)
         if not args.json:
@@ -55,9 +59,9 @@ def cmd_modes(args) -> int:
             spread = grid[0, :, :, 0]
             print(f"over x in [-0.04, 0.04] at dm = 0 the lower mode varies by at most "
                   f"{np.max(spread.max(axis=1) - spread.min(axis=1)):.3g} rad/s at fixed y")
-        if args.map_plot:
-            _map_figure(p, grid, dms, args.map_plot)
-            print(f"wrote {args.map_plot}")
+        if map_plot:
+            _map_figure(p, grid, dms, map_plot)
+            print(f"wrote {map_plot}")
     out = dict(modes_rad_s=m.elastic_rad_s.tolist(), omega_sq=m.omega_sq.tolist(),
                k_t=float(p.k_t), b_t=float(p.b_t), pose=m.pose.tolist(), dm=m.dm,
                damping_ratio_lower=lower_mode_damping_ratio(p, m.pose, m.dm))

@@ -8,15 +8,16 @@ import pathlib
 import numpy as np
 import pandas as pd
 
+from .._errors import ConfigError
 from ..controllers import DEFAULT_OMEGA
-from ..io._plotting import simulation_figure
+from ..io._plotting import figure_path, simulation_figure
 from ..sim._closedloop import SolverConfig
 from ..studies._simulate import make_trajectory, simulate
 from ..trajectories._trajectories import PAPER_TRAJECTORIES
 from ._args import (
-    EPILOG_POSE, add_controller_option, add_dm_option, add_gains_json_option, add_json_option,
-    add_plant_options, add_sign_option, add_solver_options, gains_arg, json_line, load_params_arg,
-    number, pair,
+    EPILOG_POSE, add_controller_option, add_dm_option, add_format_option, add_gains_json_option,
+    add_json_option, add_plant_options, add_sign_option, add_solver_options, gains_arg, json_line,
+    load_params_arg, number, pair,
 )
 
 
@@ -28,6 +29,17 @@ def add_parser(sub, parents):
                     + EPILOG_POSE,
         epilog="example: biglide simulate --controller smc-bs --trajectory T2 --dm 0.3 --plot t2.png",
     )
+    add_simulation_options(sp)
+    add_json_option(sp)
+    sp.add_argument("--plot", metavar="FILE", help="figure: x-y response, error and both forces")
+    add_format_option(sp)
+    sp.add_argument("--save", metavar="FILE", help="time series, .csv, .parquet or .npz by the suffix")
+    sp.set_defaults(func=cmd_simulate)
+    return sp
+
+
+def add_simulation_options(sp):
+    """The options that say which simulation runs (also ``biglide animate``'s)."""
     add_controller_option(sp)
     sp.add_argument("--trajectory", metavar="T", help=f"{'|'.join(PAPER_TRAJECTORIES)} (default T1)")
     sp.add_argument("--from", dest="start_pose", type=pair, metavar="X,Y", help="start pose of a quintic move")
@@ -44,14 +56,11 @@ def add_parser(sub, parents):
     sp.add_argument("--sample-rate", type=number, metavar="HZ",
                     help="sampled controller with zero-order hold (default: continuous)")
     add_solver_options(sp)
-    add_json_option(sp)
-    sp.add_argument("--plot", metavar="FILE.png", help="figure: x-y response, error and both forces")
-    sp.add_argument("--save", metavar="FILE", help="time series (.csv, .parquet or .npz)")
-    sp.set_defaults(func=cmd_simulate)
-    return sp
 
 
-def cmd_simulate(args) -> int:
+def run_from_args(args, n_save: int):
+    """The simulation the options of :func:`add_simulation_options` ask for, and its
+    trajectory's name."""
     p = load_params_arg(args)
     if args.trajectory is None and args.start_pose is None and args.end_pose is None:
         args.trajectory = "T1"
@@ -59,16 +68,23 @@ def cmd_simulate(args) -> int:
                            move_time=args.move_time, horizon=args.horizon)
     solver = SolverConfig(rtol=args.rtol, atol=args.atol, dt=args.dt,
                           solver=args.solver or ("rk4" if args.dt else "tsit5"))
-    n_save = 401 if (args.plot or args.save) else 0
     res = simulate(args.controller, traj, params=p, plant=args.plant, dm=args.dm,
                    measurement=args.measure, friction=args.friction, omega=args.omega,
                    gains=gains_arg(args.gains), sign=args.sign, sample_rate=args.sample_rate,
                    start=args.start, solver=solver, n_save=n_save, allow_fast=args.allow_fast)
-    crit = res.criteria()
     name = args.trajectory or f"({traj.P0[0]:g},{traj.P0[1]:g})->({traj.P1[0]:g},{traj.P1[1]:g})"
-    if args.plot:
-        simulation_figure(res, f"{args.controller}, {args.plant} plant, {name}, dm = {args.dm:g} kg",
-                          args.plot)
+    return res, name
+
+
+def cmd_simulate(args) -> int:
+    # checked before the run: a bad suffix would otherwise fail after it
+    plot = figure_path(args.plot, args.fig_format) if args.plot else None
+    if args.save:
+        _check_series_path(args.save)
+    res, name = run_from_args(args, 401 if (plot or args.save) else 0)
+    crit = res.criteria()
+    if plot:
+        simulation_figure(res, f"{args.controller}, {args.plant} plant, {name}, dm = {args.dm:g} kg", plot)
     if args.save:
         save_series(res, args.save)
     if not args.json:
@@ -80,7 +96,7 @@ def cmd_simulate(args) -> int:
                   f"ISV 1 = {crit['isv_1']:.6g} N^2 s, ISV 2 = {crit['isv_2']:.6g} N^2 s")
         else:
             print(f"UNSTABLE: {crit['failure_text']} at t = {res.t_end:.4f} s")
-        for f in (args.plot, args.save):
+        for f in (plot, args.save):
             if f:
                 print(f"wrote {f}")
     out = dict(controller=args.controller, trajectory=name, plant=args.plant, measure=args.measure,
@@ -91,15 +107,27 @@ def cmd_simulate(args) -> int:
     return 0
 
 
-def save_series(res, path):
-    """The saved samples of ``res`` (t, x, y, x_ref, y_ref, Gamma_1, Gamma_2) as .npz, .parquet or CSV."""
+SERIES_FORMATS = (".csv", ".parquet", ".npz")
+
+
+def _check_series_path(path) -> pathlib.Path:
     path = pathlib.Path(path)
+    if path.suffix.lower() not in SERIES_FORMATS:
+        raise ConfigError(f"--save {str(path)!r}: unknown format {path.suffix!r}; allowed: "
+                          + ", ".join(SERIES_FORMATS))
+    return path
+
+
+def save_series(res, path):
+    """The saved samples of ``res`` (t, x, y, x_ref, y_ref, Gamma_1, Gamma_2) as CSV, Parquet
+    or .npz, by the suffix of ``path``."""
+    path = _check_series_path(path)
     ok = np.isfinite(res.ts)
     cols = {"t": res.ts[ok], "x": res.P[ok, 0], "y": res.P[ok, 1], "x_ref": res.P_ref[ok, 0],
             "y_ref": res.P_ref[ok, 1], "Gamma_1": res.force[ok, 0], "Gamma_2": res.force[ok, 1]}
-    if path.suffix == ".npz":
+    if path.suffix.lower() == ".npz":
         np.savez(path, **cols)
-    elif path.suffix == ".parquet":
+    elif path.suffix.lower() == ".parquet":
         pd.DataFrame(cols).to_parquet(path)
     else:
         pd.DataFrame(cols).to_csv(path, index=False)

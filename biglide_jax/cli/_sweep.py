@@ -7,8 +7,8 @@ import sys
 
 from ..studies._sweep import DEFAULT_CONFIG, load_config, run_sweep
 from ._args import (
-    add_controller_option, add_gains_json_option, add_json_option, add_progress_option, add_sign_option,
-    gains_arg, json_line, load_params_arg,
+    add_controller_option, add_format_option, add_gains_json_option, add_json_option, add_progress_option,
+    add_sign_option, gains_arg, json_line, load_params_arg,
 )
 
 
@@ -30,6 +30,7 @@ def add_parser(sub, parents):
     sp.add_argument("--chunk", type=int, help="samples per chunk file (default 256)")
     add_sign_option(sp)
     add_progress_option(sp)
+    add_format_option(sp)
     add_json_option(sp, "last stdout line: the summary as JSON")
     sp.add_argument("--out", required=True, metavar="DIR", help="output directory (resumed if it holds "
                                                                "a sweep of the same command)")
@@ -41,16 +42,17 @@ def cmd_sweep(args) -> int:
     p = load_params_arg(args)
     cfg = load_config(args.config, {"chunk": args.chunk} if args.chunk else None)
     try:
+        fmt = args.fig_format or "png"
         summary = run_sweep(args.controller, args.out, samples=args.samples, seed=args.seed,
                             gains=gains_arg(args.gains), config=cfg, params=p,
-                            progress=not args.no_progress, sign=args.sign)
+                            progress=not args.no_progress, sign=args.sign, fig_format=fmt).attrs
     except KeyboardInterrupt:
         done = len(list(pathlib.Path(args.out, "chunks").glob("part-*.parquet")))
         print(f"biglide sweep: interrupted; {done} finished chunk(s) kept in {args.out}/chunks; "
               "rerun the same command to resume", file=sys.stderr)
         return 130
     print(f"wrote {args.out}/results.parquet ({summary['rollouts']} rollouts), summary.json, "
-          f"criteria.png, failure_map.png; failure rate {summary['failure_rate']:.3f}; "
+          f"criteria.{fmt}, failure_map.{fmt}; failure rate {summary['failure_rate']:.3f}; "
           f"marginal throughput {summary['marginal_rollouts_per_s']:.0f} rollouts/s this run")
     if args.json:
         print(json_line(summary))

@@ -19,8 +19,8 @@ from ..tuning._objective import (
 )
 from ..tuning._param import DEFAULT_EPS_FLOOR, DEFAULT_SWITCHING_MAX
 from ._args import (
-    add_controller_option, add_json_option, add_plant_options, add_progress_option, json_line,
-    load_params_arg, number,
+    add_controller_option, add_format_option, add_json_option, add_plant_options, add_progress_option,
+    json_line, load_params_arg, number,
 )
 
 
@@ -84,6 +84,7 @@ def add_parser(sub, parents):
     sp.add_argument("--no-exact", action="store_true", help="skip the exact-sign evaluation")
     sp.add_argument("--no-compare", action="store_true",
                     help="skip CMA-ES and random search at the same budget (one seed each)")
+    add_format_option(sp)
     add_progress_option(sp)
     sp.set_defaults(func=cmd_tune)
     return sp
@@ -110,7 +111,9 @@ def cmd_tune(args) -> int:
     cfg = config_from_args(args, params)
     out = args.out or f"results/tune/{cfg.controller}-{cfg.plant}"
     log = (lambda m: print(m, file=sys.stderr)) if args.json else print
-    res = run_tune(cfg, out, params=params, resume=not args.fresh, progress=not args.no_progress, log=log)
+    fmt = args.fig_format or "png"
+    res = run_tune(cfg, out, params=params, resume=not args.fresh, progress=not args.no_progress, log=log,
+                   fig_format=fmt)
     tg = res["targets"]
     summary = (f"tuned {cfg.controller} on the {cfg.plant} plant: objective {res['baseline_objective']:.4g} -> "
                f"{res['objective']:.4g}; stable {res['baseline_stable']}/{res['n_scenarios']} -> "
@@ -118,7 +121,7 @@ def cmd_tune(args) -> int:
     log(summary)
     if tg.get("iae_ratio") is not None:
         log(f"over the baseline-stable scenarios: IAE x {tg['iae_ratio']:.3f}, ISV x {tg['isv_ratio']:.3f}")
-    log(f"wrote {out}/gains.json, history.csv, convergence.png, report.md")
+    log(f"wrote {out}/gains.json, history.csv, convergence.{fmt}, report.md")
     if args.json:
         keep = ("controller", "plant", "out", "gains", "baseline_gains", "objective", "baseline_objective",
                 "rollouts", "tune_rollouts", "poles", "poles_strict", "pole_bound", "feasible",

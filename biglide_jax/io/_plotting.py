@@ -8,9 +8,12 @@ user's matplotlib backend as it was.
 
 from __future__ import annotations
 
+import pathlib
+
 import numpy as np
 from matplotlib.figure import Figure
 
+from .._errors import ConfigError
 from ..controllers import CONTROLLERS
 
 # one colour of matplotlib's cycle per registered controller, in registry order, so that a
@@ -18,9 +21,47 @@ from ..controllers import CONTROLLERS
 COLORS = {name: f"C{i}" for i, name in enumerate(CONTROLLERS)}
 
 
+FIGURE_FORMATS = ("png", "pdf", "svg")
+
+
 def new_figure(figsize=(7, 4.5)) -> Figure:
-    """A figure outside pyplot: save it with ``fig.savefig(path)``; nothing to close."""
+    """A figure outside pyplot: save it with :func:`save_figure`; nothing to close."""
     return Figure(figsize=figsize)
+
+
+def check_format(fmt: str) -> str:
+    if fmt not in FIGURE_FORMATS:
+        raise ConfigError(f"unknown figure format {fmt!r}; allowed: {', '.join(FIGURE_FORMATS)}")
+    return fmt
+
+
+def figure_path(path, fmt: str | None = None) -> pathlib.Path:
+    """The file a figure goes to: ``path`` in format ``fmt`` (png, pdf or svg).
+
+    Without ``fmt`` the suffix says the format (none: png); with it, a path without a
+    suffix gets ``.fmt`` and one with another figure suffix is refused, so that a file
+    never holds a format its name does not say.
+    """
+    path = pathlib.Path(path)
+    suffix = path.suffix.lower().lstrip(".")
+    if fmt is None:
+        if not suffix:
+            return path.with_suffix(".png")
+        if suffix not in FIGURE_FORMATS:
+            raise ConfigError(f"figure {str(path)!r}: unknown format {path.suffix!r}; allowed: "
+                              + ", ".join(f".{f}" for f in FIGURE_FORMATS))
+        return path
+    check_format(fmt)
+    if not suffix:
+        return path.with_suffix(f".{fmt}")
+    if suffix != fmt:
+        raise ConfigError(f"figure {str(path)!r} does not end in .{fmt} (--format {fmt})")
+    return path
+
+
+def save_figure(fig: Figure, path, dpi: int = 110):
+    """Write ``fig``; the suffix of ``path`` gives the format (png, pdf or svg)."""
+    fig.savefig(figure_path(path), dpi=dpi)
 
 
 def _style(name: str) -> dict:
@@ -66,7 +107,7 @@ def response_figure(series: dict, title: str, path):
         ax.grid(alpha=0.3)
     fig.suptitle(title)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path)
 
 
 def criteria_bars(rows: list[dict], dm: float, title: str, path):
@@ -105,7 +146,7 @@ def criteria_bars(rows: list[dict], dm: float, title: str, path):
     axes[0, 0].legend(fontsize=7, ncol=2)
     fig.suptitle(title)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path)
 
 
 def capacity_figure(capacity: dict, dm_max: float, path):
@@ -130,7 +171,7 @@ def capacity_figure(capacity: dict, dm_max: float, path):
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3, axis="y")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path)
 
 
 def simulation_figure(res, title: str, path):

@@ -25,6 +25,7 @@ from ..sim._batch import run_stacked
 from ..sim._closedloop import SolverConfig, failure_reason
 from ..trajectories._trajectories import paper_trajectory
 from ._simulate import make_plant
+from ._table import CRITERIA_TYPES, typed_frame
 
 AXES = ("x", "y")
 
@@ -125,11 +126,14 @@ def _bad_value(raw, key):
 def evaluate(controller: str, table: GainTable, *, trajectories=("T1", "T2", "T3", "T4"),
              dms=(0.0, 0.816), params: Params | None = None, plant: str = "elastic",
              measurement: str = "link", sign: str = "tanh", start: str = "equilibrium",
-             solver: SolverConfig = SolverConfig(), lanes: int = 64, progress=None) -> dict:
+             solver: SolverConfig = SolverConfig(), lanes: int = 64, progress=None) -> pd.DataFrame:
     """Every valid gain row x trajectory x payload in chunked, sharded, vmapped calls.
 
-    Returns ``dict(rows=[...], seconds=..., marginal_rollouts_per_s=...)``; one row per
-    (gain row, trajectory, dm) in that order, skipped rows marked ``skipped``.
+    Returns a DataFrame with one row per (gain row, trajectory, dm), in that order:
+    ``gain_id`` (int), ``trajectory`` (str), ``dm`` (float), the gains ``KEY_x, KEY_y``,
+    the criteria (float; ``inf`` when the run failed, NaN when skipped), ``stable``
+    (bool) and ``failure`` (str; ``skipped`` for an invalid gain row). ``frame.attrs``
+    holds ``seconds``, ``rollouts`` and ``marginal_rollouts_per_s``.
     """
     params = paper_params() if params is None else params
     ctrl = make_controller(controller, params, sign)
@@ -176,8 +180,10 @@ def evaluate(controller: str, table: GainTable, *, trajectories=("T1", "T2", "T3
                                isv_1=val(out["isv"][j, 0]), isv_2=val(out["isv"][j, 1]),
                                stable=ok, failure=failure_reason(code))
                 result_rows.append(row)
-    return dict(rows=result_rows, seconds=seconds, rollouts=n,
-                marginal_rollouts_per_s=timer.marginal_rate())
+    types = {"gain_id": "int64", "trajectory": "str", "dm": "float64",
+             **{c: "float64" for c in gain_columns(gtype.KEYS)}, **CRITERIA_TYPES}
+    return typed_frame(result_rows, types, dict(seconds=seconds, rollouts=n,
+                                                marginal_rollouts_per_s=timer.marginal_rate()))
 
 
 def _with_dm(plants, dms):

@@ -8,7 +8,8 @@
    {link, motor};
 3. the payload capacity of every controller on both plants (batched trisection);
 4. the linearised closed-loop eigenvalues at the start poses, which explain the
-   divergences;
+   divergences, and the loop-at-a-time gain and phase margins of the paper's gains (and
+   of the tuned ones) there;
 
 and writes ``metrics.csv``, ``metrics_rigid.csv``, ``sensitivity.csv``,
 ``capacity.csv``, figures like the paper's Figs 3-8, and ``report.md``.
@@ -22,10 +23,12 @@ import pathlib
 import time
 
 import numpy as np
+import pandas as pd
 from tqdm.auto import tqdm
 
+from ..analysis import margin_rows
 from ..controllers import CONTROLLERS, DEFAULT_OMEGA, DEFAULT_SWITCHING_GAIN, make_controller, payload_demand
-from ..io._plotting import capacity_figure, criteria_bars, response_figure
+from ..io._plotting import capacity_figure, check_format, criteria_bars, response_figure
 from ..model._params import Params, paper_params
 from ..plants._modes import calibrate_damping, modes
 from ..sim._batch import criteria_rows, run_batch
@@ -33,6 +36,7 @@ from ..sim._closedloop import SolverConfig, linearised_eigenvalues
 from ..trajectories._trajectories import PAPER_TRAJECTORIES, paper_trajectory
 from ._capacity import payload_capacity
 from ._simulate import make_plant
+from ._table import CRITERIA_TYPES, typed_frame
 from ._tuned import targets, tuned_gains_from_dir
 
 METRIC_COLUMNS = ["controller", "trajectory", "dm", "iae_x", "iae_y", "isv_1", "isv_2", "stable", "failure"]
@@ -173,14 +177,21 @@ def _tuned_study(params, kind, tuned: dict, trajs, dms, *, progress=None):
 
 
 def reproduce(out_dir="results/reproduce", params: Params | None = None, *, progress: bool = True,
-              capacity_iters: int = 6, tuned=None) -> dict:
-    """Run the whole study and write its files into ``out_dir``; returns a summary dict.
+              capacity_iters: int = 6, tuned=None, fig_format: str = "png") -> pd.DataFrame:
+    """Run the whole study and write its files into ``out_dir``.
+
+    Returns the runs of the comparison on both plants as a DataFrame (``plant``,
+    ``controller``, ``trajectory`` and ``failure`` str, ``dm``, the criteria and ``t_end``
+    float, ``stable`` bool: the rows of ``metrics.csv`` and ``metrics_rigid.csv``), with
+    the summary of ``summary.json`` in ``frame.attrs``. Figures are written as
+    ``fig_format`` (png, pdf or svg).
 
     ``tuned``: a directory written by ``biglide tune`` (or a directory of such
     directories); its controllers join the comparison as ``NAME-tuned`` (one gain set for
     all trajectories) on both plants, in the metrics, figures, payload capacity and a
     report section against their pole-placement baselines.
     """
+    check_format(fig_format)
     t_start = time.perf_counter()
     params = paper_params() if params is None else params
     tuned = _load_tuned(tuned) if tuned is not None else {"elastic": {}, "rigid": {}}
@@ -240,22 +251,23 @@ def reproduce(out_dir="results/reproduce", params: Params | None = None, *, prog
         labels = ctrls + [n + TUNED_SUFFIX for n in tuned[kind]]
         for t in ("T1", "T2"):
             for dm in dms:
-                name = f"fig_{kind}_{t}_dm{dm:g}.png"
+                name = f"fig_{kind}_{t}_dm{dm:g}.{fig_format}"
                 response_figure({c: series[(c, t, dm)] for c in labels},
                                 f"{kind} plant, {t}, dm = {dm:g} kg", out / name)
                 figures.append(name)
         for dm in dms:
-            name = f"fig_{kind}_criteria_dm{dm:g}.png"
+            name = f"fig_{kind}_criteria_dm{dm:g}.{fig_format}"
             criteria_bars(rows, dm, f"criteria over T1-T4, {kind} plant, dm = {dm:g} kg", out / name)
             figures.append(name)
-    capacity_figure(cap, dm_max, out / "fig_capacity.png")
-    figures.append("fig_capacity.png")
+    capacity_figure(cap, dm_max, out / f"fig_capacity.{fig_format}")
+    figures.append(f"fig_capacity.{fig_format}")
 
     eig = _eigen_table(params)
+    margins = _margin_table(params, tuned["elastic"])
     elapsed = time.perf_counter() - t_start
     report = _report(params, rows_e, rows_r, sens_rows, cap, cap_traj, eig,
                      _claims(rows_e, rows_r, series_e, series_r, cap), figures, elapsed,
-                     tuned=tuned)
+                     tuned=tuned, margins=margins)
     (out / "report.md").write_text(report)
     summary = dict(out=str(out), rollouts=n_runs, seconds=round(elapsed, 1),
                    stable_elastic=sum(r["stable"] for r in rows_e if r["controller"] in ctrls),
@@ -267,7 +279,44 @@ def reproduce(out_dir="results/reproduce", params: Params | None = None, *, prog
             stable=sum(r["stable"] for r in tuned_rows[kind] if r["controller"] == n + TUNED_SUFFIX))
             for n, (_, src) in d.items()} for kind, d in tuned.items()}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    return summary
+    runs = [dict(plant=kind, **r) for kind, rows in (("elastic", rows_e), ("rigid", rows_r)) for r in rows]
+    return typed_frame(runs, {"plant": "str", "controller": "str", "trajectory": "str", "dm": "float64",
+                              **CRITERIA_TYPES, "t_end": "float64"}, summary)
+
+
+def _margin_table(params, tuned_elastic: dict) -> list[dict]:
+    """Loop-at-a-time margins on the elastic plant at T1's and T2's start: the paper's
+    gains, and the tuned ones (one gain set for both poses) as ``NAME-tuned``."""
+    rows = margin_rows(params, label="pole placement")
+    if tuned_elastic:
+        tuned_rows = margin_rows(params, {n: g for n, (g, _) in tuned_elastic.items()}, label="tuned")
+        rows += [dict(r, controller=r["controller"] + TUNED_SUFFIX) for r in tuned_rows]
+    return rows
+
+
+def _margin_lines(rows) -> list[str]:
+    """The report's margin table: per controller and pose, gain margin (dB) and phase margin
+    (deg) of each axis, and the closed-loop bandwidth."""
+
+    def cell(v, fmt):
+        return "none" if v is None else format(v, fmt)
+
+    lines = [
+        "Gain and phase margins of each axis' loop (broken at that actuator's force, the other "
+        "axis' loop closed; python-control's `margin`), same plant as the eigenvalue table, at "
+        "damping ratio 0.3; `none`: no crossover. See `biglide bode` for the figures.",
+        "",
+        "| controller | pose | axis | gain margin (dB) | at (rad/s) | phase margin (deg) | at (rad/s) "
+        "| closed-loop bandwidth (rad/s) | closed loop |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['controller']} | {r['pose']} | {r['axis']} | {cell(r['gain_margin_db'], '+.1f')} | "
+            f"{cell(r['phase_crossover'], '.1f')} | {cell(r['phase_margin_deg'], '+.0f')} | "
+            f"{cell(r['gain_crossover'], '.1f')} | {cell(r['bandwidth'], '.1f')} | "
+            f"{'stable' if r['closed_loop_stable'] else 'unstable'} |")
+    return lines + [""]
 
 
 def _eigen_table(params):
@@ -323,7 +372,7 @@ def _tuned_section(rows_by_plant: dict, cap: dict, tuned: dict) -> list[str]:
 
 
 def _report(params, rows_e, rows_r, sens_rows, cap, cap_traj, eig, claims, figures, elapsed,
-            tuned=None):
+            tuned=None, margins=()):
     m_ref = modes(params)
     m_low = modes(params, PAPER_TRAJECTORIES["T1"][0])
     m_pay = modes(params, PAPER_TRAJECTORIES["T1"][0], float(params.dm_paper))
@@ -378,8 +427,10 @@ def _report(params, rows_e, rows_r, sens_rows, cap, cap_traj, eig, claims, figur
     ]
     for zeta, label, vals in eig:
         lines.append(f"| {zeta:g} | {label} | " + " | ".join(f"{v:+.2f}" for v in vals.values()) + " |")
+    lines += [""]
+    if margins:
+        lines += _margin_lines(margins)
     lines += [
-        "",
         "The measurement is on the linkage and the force acts on the actuator through the "
         "spring: a non-collocated loop. With the actuator carrying half the cart mass (m_a = "
         f"{float(params.m_a):g} kg) the phase of the plant drops by 180 degrees across the "
@@ -447,7 +498,7 @@ def _report(params, rows_e, rows_r, sens_rows, cap, cap_traj, eig, claims, figur
                          + f" | {cap[kind][c]:.3f} |")
     lines += [
         "",
-        "![capacity](fig_capacity.png)",
+        "![capacity](" + next((f for f in figures if f.startswith("fig_capacity")), "fig_capacity.png") + ")",
         "",
         "## The paper's claims",
         "",

@@ -37,7 +37,7 @@ from tqdm.auto import tqdm
 from .._errors import ConfigError
 from ..controllers import make_controller
 from ..io._json import jsonable as _jsonable
-from ..io._plotting import new_figure
+from ..io._plotting import check_format, new_figure, save_figure
 from ..model._params import PARAM_NAMES, Params, paper_params
 from ..plants import SensedPlant
 from ..sim._batch import run_stacked
@@ -168,8 +168,15 @@ def _check_manifest(path: pathlib.Path, manifest: dict):
 
 def run_sweep(controller: str, out_dir, *, samples: int, seed: int = 0, gains: dict | None = None,
               config: dict | None = None, params: Params | None = None, progress: bool = True,
-              sign: str = "tanh") -> dict:
-    """Run (or resume) a sweep into ``out_dir``; returns the summary dict."""
+              sign: str = "tanh", fig_format: str = "png") -> pd.DataFrame:
+    """Run (or resume) a sweep into ``out_dir``.
+
+    Returns the results (the DataFrame of ``results.parquet``: one row per sample and
+    trajectory, the sampled parameters, the criteria, ``stable`` and ``failure``), with
+    the summary of ``summary.json`` in ``frame.attrs``. The figures are written as
+    ``fig_format`` (png, pdf or svg).
+    """
+    check_format(fig_format)
     if not isinstance(samples, int) or samples < 1:
         raise ConfigError(f"--samples {samples!r} must be a positive integer")
     params = paper_params() if params is None else params
@@ -241,8 +248,9 @@ def run_sweep(controller: str, out_dir, *, samples: int, seed: int = 0, gains: d
     summary.update(controller=controller, samples=samples, seed=seed, rollouts=int(len(results)),
                    seconds_this_run=round(elapsed, 2), marginal_rollouts_per_s=rate)
     (out / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2))
-    figures(results, out)
-    return summary
+    figures(results, out, fig_format)
+    results.attrs.update(summary)
+    return results
 
 
 QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
@@ -261,7 +269,7 @@ def summarize(results, cfg) -> dict:
     return out
 
 
-def figures(results, out):
+def figures(results, out, fig_format: str = "png"):
     """Criteria distributions per trajectory, and a failure map over payload x stiffness."""
     trajs = sorted(results["trajectory"].unique())
     fig = new_figure(figsize=(11, 4))
@@ -281,7 +289,7 @@ def figures(results, out):
             ax.text(0.5, 0.5, "no stable rollout", transform=ax.transAxes, ha="center")
         ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(out / "criteria.png", dpi=110)
+    save_figure(fig, out / f"criteria.{fig_format}")
 
     fig = new_figure(figsize=(6.5, 5))
     ax = fig.subplots()
@@ -292,7 +300,7 @@ def figures(results, out):
     fig.colorbar(h, ax=ax, label="fraction of trajectories failed")
     ax.set(xlabel="payload dm (kg)", ylabel="joint stiffness k_t (N/m)", title="failure map")
     fig.tight_layout()
-    fig.savefig(out / "failure_map.png", dpi=110)
+    save_figure(fig, out / f"failure_map.{fig_format}")
 
 
 def config_digest(cfg: dict) -> str:

@@ -40,11 +40,11 @@ def _eval_rows(problem: Problem, table_path, names, *, sign="tanh", solver=Solve
     dms = sorted({s.dm for s in problem.scenarios})
     res = evaluate(cfg.controller, table, trajectories=trajs, dms=dms, params=problem.params,
                    plant=cfg.plant, measurement=cfg.measurement, sign=sign, solver=solver)
-    by = {(r["gain_id"], r["trajectory"], r["dm"]): r for r in res["rows"]}
+    by = {(r["gain_id"], r["trajectory"], r["dm"]): r for r in res.to_dict("records")}
     out = {}
     for i, name in enumerate(names):
         out[name] = [dict(by[(i, s.trajectory, float(s.dm))], t_end=float("nan")) for s in problem.scenarios]
-    return out, res["rollouts"]
+    return out, res.attrs["rollouts"]
 
 
 def evaluate_result(problem: Problem, gains, out_dir, *, counter, log=None) -> dict:

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..io._plotting import new_figure
+from ..io._plotting import new_figure, save_figure
 
 
 def convergence_figure(history, baseline_objective, path, title):
@@ -32,7 +32,7 @@ def convergence_figure(history, baseline_objective, path, title):
         ax2b.legend(fontsize=8, loc="upper right")
         ax2.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path)
 
 
 
@@ -53,4 +53,4 @@ def comparison_figure(comp: dict, baseline_objective, path, title):
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path)

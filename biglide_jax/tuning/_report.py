@@ -231,7 +231,7 @@ def write_report(path, problem: Problem, result: dict):
         if comp["cma-es"]:
             lines.append(f"| CMA-ES | {comp['cma-es']['best']:.6g} | {comp['cma-es']['seconds']:.1f} |")
         lines += [f"| random search | {comp['random']['best']:.6g} | {comp['random']['seconds']:.1f} |", "",
-                  "![comparison](compare.png)"]
+                  f"![comparison](compare.{result.get('fig_format', 'png')})"]
     lines += ["", "## Rollout budget and timings", "",
               f"- Rollouts: {result['rollouts']} in all; the optimisation used {result['tune_rollouts']} "
               f"({cfg.steps} gradient steps x {obj.n} scenarios; a gradient counts as the rollouts it "
@@ -245,7 +245,7 @@ def write_report(path, problem: Problem, result: dict):
                          f"**{tm[f'{m}_ratio']:.1f} x** the forward rollouts (compile {tm[f'{m}_compile_s']:.1f} s).")
     lines += [f"- Optimisation wall time {result['optimise_s']:.1f} s; evaluation {ev['eval_s']:.1f} s; capacity "
               f"{cap.get('seconds', 0.0):.1f} s.", "",
-              "## Convergence", "", "![convergence](convergence.png)", ""]
+              "## Convergence", "", f"![convergence](convergence.{result.get('fig_format', 'png')})", ""]
     if result.get("notes"):
         lines += ["## Notes", ""] + [f"- {n}" for n in result["notes"]] + [""]
     pathlib.Path(path).write_text("\n".join(lines))

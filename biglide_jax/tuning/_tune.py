@@ -32,6 +32,7 @@ import pathlib
 import time
 
 from ..io._json import jsonable as _clean
+from ..io._plotting import check_format
 from ._config import TuneConfig, build_problem
 from ._evaluate import compare_blackbox, evaluate_result
 from ._figures import comparison_figure, convergence_figure
@@ -40,8 +41,10 @@ from ._report import _notes, _poles_json, write_history, write_report
 
 
 def run_tune(config: TuneConfig, out_dir, *, params=None, resume=True, progress=True,
-             callback=None, log=None) -> dict:
-    """Tune, evaluate and write every output into ``out_dir``; returns the summary dict."""
+             callback=None, log=None, fig_format: str = "png") -> dict:
+    """Tune, evaluate and write every output into ``out_dir`` (figures as ``fig_format``:
+    png, pdf or svg); returns the summary dict."""
+    check_format(fig_format)
     t_start = time.perf_counter()
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -65,7 +68,7 @@ def run_tune(config: TuneConfig, out_dir, *, params=None, resume=True, progress=
         before = obj.rollouts
         comp = compare_blackbox(problem, state["history"], tune_rollouts, log=log)
         comp["rollouts"] = obj.rollouts - before
-        comparison_figure(comp, base_val, out / "compare.png",
+        comparison_figure(comp, base_val, out / f"compare.{fig_format}",
                           f"{config.controller}, {config.plant} plant: same objective, constraint, budget")
     rollouts = obj.rollouts + counter[0]
     base_g = obj.baseline_gains[0]
@@ -79,7 +82,7 @@ def run_tune(config: TuneConfig, out_dir, *, params=None, resume=True, progress=
     gains_d = gains.as_dict()
     (out / "gains.json").write_text(json.dumps(gains_d, indent=2) + "\n")
     write_history(out / "history.csv", state["history"])
-    convergence_figure(state["history"], base_val, out / "convergence.png",
+    convergence_figure(state["history"], base_val, out / f"convergence.{fig_format}",
                        f"{config.controller}, {config.plant} plant, {config.objective}")
     result = dict(
         controller=config.controller, plant=config.plant, measurement=config.measurement,
@@ -99,7 +102,7 @@ def run_tune(config: TuneConfig, out_dir, *, params=None, resume=True, progress=
         stable=sum(r["stable"] for r in ev["tanh"]["tuned"]),
         baseline_stable=sum(r["stable"] for r in ev["tanh"]["baseline"]), n_scenarios=obj.n,
         targets=ev["targets"], evaluation=ev, config=config.as_dict(),
-        comparison={k: v for k, v in comp.items()} if comp else None,
+        comparison={k: v for k, v in comp.items()} if comp else None, fig_format=fig_format,
     )
     if comp:
         result["targets"]["gradient_lowest"] = comp["gradient_lowest"]
