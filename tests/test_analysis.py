@@ -109,7 +109,7 @@ def test_bode_json_default_plant(capsys, tmp_path, pose, lo, hi):
     assert data["controller"] == "smc-bs" and data["plant"] == "elastic"
     assert lo <= data["resonances"][0]["omega"] <= hi
     assert data["antiresonances"] and all(z["omega"] > 0 for z in data["antiresonances"])
-    assert len(data["margins"]) == 2 and {m["axis"] for m in data["margins"]} == {"x", "y"}
+    assert [m["actuator"] for m in data["margins"]] == [1, 2]
     for m in data["margins"]:
         assert set(m) >= {"gain_margin_db", "phase_margin_deg", "gain_crossover", "phase_crossover"}
     assert len(data["bandwidth"]) == 2 and isinstance(data["closed_loop_stable"], bool)
@@ -134,3 +134,18 @@ def test_bode_rigid_plant_has_no_resonance(capsys):
     data = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert data["resonances"] == [] and data["antiresonances"] == []
     assert data["closed_loop_stable"] is True
+
+
+def test_reproduce_margin_table_rows():
+    from biglide_jax.studies._reproduce import _margin_lines
+
+    ctrl = bj.make_controller("ctc", P)
+    rows = bj.analysis.margin_rows(P, {"ctc": ctrl.default_gains(bj.DEFAULT_OMEGA, T1_START)}, label="tuned")
+    assert [(r["controller"], r["pose"], r["actuator"], r["axis"]) for r in rows] == [
+        ("ctc", "T1 start", 1, "x"), ("ctc", "T1 start", 2, "y"), ("ctc", "T2 start", 1, "x"),
+        ("ctc", "T2 start", 2, "y")]
+    lin = bj.linearize(bj.make_plant(P, "elastic", 0.0, friction="none"), T1_START, ctrl,
+                       ctrl.default_gains(bj.DEFAULT_OMEGA, T1_START))
+    assert rows[0]["phase_margin_deg"] == margins(lin.loop)[0]["phase_margin_deg"]
+    text = "\n".join(_margin_lines(rows))
+    assert "| ctc | T1 start | 1 |" in text and "gain margin (dB)" in text

@@ -37,7 +37,7 @@ def test_animate_from_a_saved_series(tmp_path, capsys):
     assert main(["animate", "--series", str(series), "--fps", "5", "--out", str(out), "--json"]) == 0
     info = _last_json(capsys)
     # real time by default: the 0.6 s rollout at 5 fps
-    assert info["frames"] == 3 and info["exaggerate"] == 10.0
+    assert info["frames"] == 3 and info["exaggerate"] == 5.0
     with Image.open(out) as im:
         assert im.n_frames == 3 and im.size == (640, 400)
 

@@ -19,6 +19,7 @@ from ..trajectories import PAPER_TRAJECTORIES
 from ._linear import linearize
 
 AXES = ("x", "y")
+ACTUATORS = (1, 2)
 # Poles and zeros slower than this (rad/s) are rigid-body ones, not resonances.
 RIGID_BELOW = 1.0
 
@@ -48,11 +49,15 @@ def resonances(sys) -> list[dict]:
     return _pairs(control.poles(sys))
 
 
+def _channel(sys, i) -> str:
+    return f"{sys.input_labels[i]} -> {sys.output_labels[i]}"
+
+
 def antiresonances(sys) -> list[dict]:
-    """Per axis, the oscillating zero pairs of the diagonal channel ``Gamma_i -> output_i``."""
+    """The oscillating zero pairs of each diagonal channel ``input_i -> output_i``."""
     out = []
-    for i, a in enumerate(AXES):
-        out += [dict(axis=a, **z) for z in _pairs(control.zeros(sys[i, i]))]
+    for i in range(min(sys.ninputs, sys.noutputs)):
+        out += [dict(channel=_channel(sys, i), **z) for z in _pairs(control.zeros(sys[i, i]))]
     return out
 
 
@@ -62,10 +67,11 @@ def peaks(sys, omega=None) -> list[dict]:
     omega = frequency_grid() if omega is None else np.asarray(omega, dtype=float)
     H = np.abs(response(sys, omega))
     out = []
-    for i, a in enumerate(AXES):
+    for i in range(min(sys.ninputs, sys.noutputs)):
         m = H[i, i]
         k = np.flatnonzero((m[1:-1] > m[:-2]) & (m[1:-1] > m[2:])) + 1
-        out += [dict(axis=a, omega=float(omega[j]), magnitude_db=float(20 * np.log10(m[j]))) for j in k]
+        out += [dict(channel=_channel(sys, i), omega=float(omega[j]), magnitude_db=float(20 * np.log10(m[j])))
+                for j in k]
     return out
 
 
@@ -89,14 +95,14 @@ def _finite(v):
 
 
 def margins(loop) -> list[dict]:
-    """Per axis of ``loop``: ``control.margin`` of its loop-at-a-time transfer, as gain
-    margin (ratio and dB), phase margin (deg) and the two crossover frequencies (rad/s);
-    ``None`` where a margin does not exist (no crossing)."""
+    """Per actuator (input) of ``loop``: ``control.margin`` of its loop-at-a-time
+    transfer, as gain margin (ratio and dB), phase margin (deg) and the two crossover
+    frequencies (rad/s); ``None`` where a margin does not exist (no crossing)."""
     out = []
-    for a, li in zip(AXES, axis_loops(loop)):
+    for a, li in zip(ACTUATORS, axis_loops(loop)):
         gm, pm, wcg, wcp = control.margin(li)
         gm_db = 20 * math.log10(gm) if gm is not None and math.isfinite(gm) and gm > 0 else None
-        out.append(dict(axis=a, gain_margin=_finite(gm), gain_margin_db=gm_db, phase_margin_deg=_finite(pm),
+        out.append(dict(actuator=a, gain_margin=_finite(gm), gain_margin_db=gm_db, phase_margin_deg=_finite(pm),
                         phase_crossover=_finite(wcg), gain_crossover=_finite(wcp)))
     return out
 
@@ -124,7 +130,8 @@ def margin_rows(params, gains_by_controller=None, *, poses=None, omega: float = 
 
     ``gains_by_controller``: ``{name: gains}`` (for example tuned gains); default: every
     registered controller with its pole-placement gains at ``omega`` at that pose. One row
-    per controller, pose and axis, with ``label`` in the ``gains`` column.
+    per controller, pose and actuator, with ``label`` in the ``gains`` column; the
+    bandwidth is that of the closed loop's axis of the same index (x for actuator 1).
     """
     poses = poses or {"T1 start": PAPER_TRAJECTORIES["T1"][0], "T2 start": PAPER_TRAJECTORIES["T2"][0]}
     plant = make_plant(params, "elastic", 0.0, friction="none")
@@ -138,6 +145,6 @@ def margin_rows(params, gains_by_controller=None, *, poses=None, omega: float = 
             stable, worst = closed_loop_stable(lin.closed_loop)
             bw = bandwidth(lin.closed_loop)
             for m, b in zip(margins(lin.loop), bw):
-                rows.append(dict(controller=name, gains=label, pose=where, **m, bandwidth=b["bandwidth"],
-                                 closed_loop_stable=stable, max_real_pole=worst))
+                rows.append(dict(controller=name, gains=label, pose=where, **m, axis=b["axis"],
+                                 bandwidth=b["bandwidth"], closed_loop_stable=stable, max_real_pole=worst))
     return rows

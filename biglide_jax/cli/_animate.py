@@ -25,8 +25,8 @@ def add_parser(sub, parents):
     sp.add_argument("--fps", type=number, default=20.0, help="frames per second (default 20)")
     sp.add_argument("--duration", type=number, metavar="S",
                     help="length of the video in seconds (default: the rollout's, real time)")
-    sp.add_argument("--exaggerate", type=number, default=10.0, metavar="K",
-                    help="magnification of the springs' deflection in the drawing (default 10)")
+    sp.add_argument("--exaggerate", type=number, default=5.0, metavar="K",
+                    help="magnification of the springs' deflection in the drawing (default 5)")
     sp.add_argument("--samples", type=int, default=401, metavar="N",
                     help="samples saved from the simulation (default 401)")
     add_json_option(sp)

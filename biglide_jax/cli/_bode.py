@@ -19,7 +19,7 @@ def add_parser(sub, parents):
         "bode", parents=parents, help="frequency responses: plant, loop transfer and margins, closed loop",
         description="Linearise the plant at a pose (automatic differentiation of the simulated field) "
                     "and a controller's loop there; print the plant's resonances and antiresonances, "
-                    "the gain and phase margins of each axis' loop and the closed loop's bandwidth, "
+                    "the gain and phase margins of each actuator's loop and the closed loop's bandwidth, "
                     "and draw them. Friction is off unless --friction says otherwise. " + EPILOG_POSE,
         epilog="example: biglide bode --controller ctc --pose=-0.04,0.025 --plot bode.svg --json",
     )
@@ -65,11 +65,12 @@ def cmd_bode(args) -> int:
     print("resonances: " + (", ".join(f"{r['omega']:.2f} rad/s (zeta {r['zeta']:.3f})"
                                        for r in s["resonances"]) or "none"))
     print("antiresonances (motor side): " + (", ".join(
-        f"{z['axis']} {z['omega']:.2f} rad/s (zeta {z['zeta']:.3f})" for z in s["antiresonances"]) or "none"))
+        f"{z['channel']} {z['omega']:.2f} rad/s (zeta {z['zeta']:.3f})" for z in s["antiresonances"]) or "none"))
     for m, b in zip(s["margins"], s["bandwidth"]):
-        print(f"axis {m['axis']}: gain margin {_fmt(m['gain_margin_db'], 'dB')} at "
+        print(f"actuator {m['actuator']}: gain margin {_fmt(m['gain_margin_db'], 'dB')} at "
               f"{_fmt(m['phase_crossover'], 'rad/s')}, phase margin {_fmt(m['phase_margin_deg'], 'deg')} "
-              f"at {_fmt(m['gain_crossover'], 'rad/s')}; closed-loop bandwidth {_fmt(b['bandwidth'], 'rad/s')}")
+              f"at {_fmt(m['gain_crossover'], 'rad/s')}; closed-loop bandwidth of {b['axis']} "
+              f"{_fmt(b['bandwidth'], 'rad/s')}")
     print("closed loop: " + ("stable" if s["closed_loop_stable"] else
                              f"UNSTABLE (largest real part {s['max_real_pole']:+.3f} 1/s)"))
     if plot:

@@ -119,7 +119,7 @@ def _zigzag(x0, y0, x1, y1, n=8, width=2.0):
 
 
 def animate(source, path, params, *, elastic: bool = True, dm: float = 0.0, fps: float = 20.0,
-            duration: float | None = None, exaggerate: float = 10.0, title: str = "",
+            duration: float | None = None, exaggerate: float = 5.0, title: str = "",
             dpi: int = 80) -> dict:
     """Write the animation of a rollout to ``path`` (.gif or .mp4); returns
     ``dict(path, frames, fps, size, exaggerate)``.

@@ -40,19 +40,18 @@ def bode_figure(result, title: str, path):
     for style, (label, sys) in zip(("-", "--"), result.plants.items()):
         H = response(sys, w)
         for i in range(2):
-            kw = dict(color=AXIS_COLORS[i], ls=style, label=f"axis {i + 1}, {label}")
+            kw = dict(color=AXIS_COLORS[i], ls=style, label=f"actuator {i + 1}, {label}")
             axes[0, 0].semilogx(w, _db(H[i, i]), **kw)
             axes[0, 1].semilogx(w, _phase(H[i, i]), **kw)
     res = ", ".join(f"{r['omega']:.1f}" for r in s["resonances"]) or "none"
-    anti = ", ".join(f"{z['omega']:.1f}" for z in s["antiresonances"]) or "none"
-    axes[0, 0].set(ylabel="|G| (dB, m/N)",
-                   title=f"(a) plant: resonances {res} rad/s, antiresonances {anti} rad/s")
-    axes[0, 1].set(ylabel="phase (deg)", title=f"(b) plant phase; omega_r = {s['omega_r']:g}, omega_r/2 dashed")
+    anti = ", ".join(sorted({f"{z['omega']:.1f}" for z in s["antiresonances"]}, key=float)) or "none"
+    axes[0, 0].set(ylabel="|G| (dB, m/N)", title=f"(a) plant; resonances (green) {res} rad/s")
+    axes[0, 1].set(ylabel="phase (deg)", title=f"(b) plant phase; antiresonances (orange) {anti}")
     for i, (li, m) in enumerate(zip(axis_loops(result.models.loop), s["margins"])):
         h = response(li, w)[0, 0]
         gm = "inf" if m["gain_margin_db"] is None else f"{m['gain_margin_db']:.1f} dB"
         pm = "n/a" if m["phase_margin_deg"] is None else f"{m['phase_margin_deg']:.0f} deg"
-        kw = dict(color=AXIS_COLORS[i], label=f"axis {m['axis']}: GM {gm}, PM {pm}")
+        kw = dict(color=AXIS_COLORS[i], label=f"actuator {m['actuator']}: GM {gm}, PM {pm}")
         axes[1, 0].semilogx(w, _db(h), **kw)
         axes[1, 1].semilogx(w, _phase(h), **kw)
         if m["gain_crossover"] is not None:
@@ -60,7 +59,7 @@ def bode_figure(result, title: str, path):
         if m["phase_crossover"] is not None:
             axes[1, 1].plot(m["phase_crossover"], -180.0, "s", color=AXIS_COLORS[i])
     axes[1, 0].axhline(0.0, color="k", lw=0.8)
-    axes[1, 0].set(ylabel="|L| (dB)", title=f"(c) loop transfer of {s['controller']}, one axis at a time")
+    axes[1, 0].set(ylabel="|L| (dB)", title=f"(c) loop transfer of {s['controller']}, one actuator at a time")
     axes[1, 1].set(ylabel="phase (deg)", title="(d) loop phase (markers: crossovers)")
     T = response(result.models.closed_loop, w)
     for i, b in enumerate(s["bandwidth"]):
@@ -79,6 +78,6 @@ def bode_figure(result, title: str, path):
         ax.grid(alpha=0.3, which="both")
     for ax in (axes[0, 0], axes[1, 0], axes[2, 0]):
         ax.legend(fontsize=7)
-    fig.suptitle(title)
+    fig.suptitle(f"{title}; omega_r = {s['omega_r']:g} rad/s (solid), omega_r / 2 (dashed)")
     fig.tight_layout()
     save_figure(fig, path)

@@ -296,25 +296,27 @@ def _margin_table(params, tuned_elastic: dict) -> list[dict]:
 
 def _margin_lines(rows) -> list[str]:
     """The report's margin table: per controller and pose, gain margin (dB) and phase margin
-    (deg) of each axis, and the closed-loop bandwidth."""
+    (deg) of each actuator's loop, and the closed-loop bandwidth of the axis of the same index."""
 
     def cell(v, fmt):
         return "none" if v is None else format(v, fmt)
 
     lines = [
-        "Gain and phase margins of each axis' loop (broken at that actuator's force, the other "
-        "axis' loop closed; python-control's `margin`), same plant as the eigenvalue table, at "
-        "damping ratio 0.3; `none`: no crossover. See `biglide bode` for the figures.",
+        "Gain and phase margins of each actuator's loop (broken at that actuator's force, the "
+        "other actuator's loop closed; python-control's `margin`), same plant as the eigenvalue "
+        "table, at damping ratio 0.3; `none`: no crossover; a negative margin in dB is the gain "
+        "reduction the loop needs. The bandwidth is the closed loop's, reference to true pose, of "
+        "axis x (actuator 1) and y (actuator 2). See `biglide bode` for the figures.",
         "",
-        "| controller | pose | axis | gain margin (dB) | at (rad/s) | phase margin (deg) | at (rad/s) "
-        "| closed-loop bandwidth (rad/s) | closed loop |",
+        "| controller | pose | actuator | gain margin (dB) | at (rad/s) | phase margin (deg) | at (rad/s) "
+        "| bandwidth (rad/s) | closed loop |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
-            f"| {r['controller']} | {r['pose']} | {r['axis']} | {cell(r['gain_margin_db'], '+.1f')} | "
+            f"| {r['controller']} | {r['pose']} | {r['actuator']} | {cell(r['gain_margin_db'], '+.1f')} | "
             f"{cell(r['phase_crossover'], '.1f')} | {cell(r['phase_margin_deg'], '+.0f')} | "
-            f"{cell(r['gain_crossover'], '.1f')} | {cell(r['bandwidth'], '.1f')} | "
+            f"{cell(r['gain_crossover'], '.1f')} | {r['axis']} {cell(r['bandwidth'], '.1f')} | "
             f"{'stable' if r['closed_loop_stable'] else 'unstable'} |")
     return lines + [""]
 
