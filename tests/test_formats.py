@@ -62,3 +62,13 @@ def test_sweep_returns_its_results_with_the_summary(tmp_path):
     pd.testing.assert_frame_equal(res, pd.read_parquet(tmp_path / "s" / "results.parquet"), check_exact=True)
     assert res.attrs["rollouts"] == 2 and "failure_rate" in res.attrs
     assert (tmp_path / "s" / "criteria.svg").is_file() and (tmp_path / "s" / "failure_map.svg").is_file()
+
+
+def test_studies_refuse_an_unknown_figure_format_before_running(tmp_path):
+    with pytest.raises(bj.ConfigError, match="unknown figure format 'eps'"):
+        bj.reproduce(tmp_path / "r", fig_format="eps", progress=False)
+    with pytest.raises(bj.ConfigError, match="unknown figure format 'eps'"):
+        bj.run_tune(bj.TuneConfig(controller="ctc", plant="rigid"), tmp_path / "t", fig_format="eps")
+    with pytest.raises(bj.ConfigError, match="unknown figure format 'eps'"):
+        bj.run_sweep("ctc", tmp_path / "s", samples=1, fig_format="eps", progress=False)
+    assert not any(tmp_path.iterdir())
