@@ -19,7 +19,9 @@ What it covers:
 * the closed-loop field ``f(t, z)`` on the flat state
   ``z = [plant state, controller state, IAE_x, IAE_y, ISV_1, ISV_2]``, the closed-loop
   rest state (``scipy.optimize.fsolve``) and a ``solve_ivp`` rollout with the failure
-  events.
+  events, and the same with the controller sampled at a given rate and its force held
+  between samples (zero-order hold);
+* an encoder model around a plant: the measured positions quantised to a step.
 
 Arrays are component-first: a 2-vector is an array of shape ``(2, ...)`` and the state
 ``z`` has shape ``(nz,)`` (one state, as ``solve_ivp`` calls the field) or ``(nz, n)``
@@ -270,6 +272,31 @@ class ElasticPlant:
         return np.concatenate([igm(pr["a"], P0) + N / pr["k_t"], P0, np.zeros(4)])
 
 
+def quantise(v, quantum):
+    """``v`` rounded to the nearest multiple of ``quantum`` (unchanged for ``quantum <= 0``)."""
+    if quantum <= 0:
+        return v
+    return np.round(v / quantum) * quantum
+
+
+@dataclasses.dataclass(frozen=True)
+class QuantisedPlant:
+    """``inner`` whose measured positions (pose and joints) are quantised to ``quantum`` m;
+    velocities are measured exactly, and everything else is the inner plant's."""
+
+    inner: object
+    quantum: float
+
+    def __getattr__(self, name):
+        if name == "inner":  # not set yet (copy, pickle): no recursion
+            raise AttributeError(name)
+        return getattr(self.inner, name)
+
+    def measure(self, x):
+        m = self.inner.measure(x)
+        return Measurement(quantise(m.P, self.quantum), m.dP, quantise(m.q, self.quantum), m.dq)
+
+
 # --------------------------------------------------------------------------------------
 # References
 # --------------------------------------------------------------------------------------
@@ -470,6 +497,10 @@ def equilibrium(plant, controller, gains, P0, *, tol=1e-9):
     return np.concatenate([u[:n], np.zeros(n)]), u[n:]
 
 
+# The failure events' names, in the order of failure_events (the library's failure reasons).
+FAILURES = ("low_singularity", "high_singularity", "stroke")
+
+
 def failure_events(plant):
     """``solve_ivp`` events for MODEL.md's failures: y <= y_min, y >= a - y_margin, stroke."""
     pr = plant.params
@@ -495,14 +526,31 @@ def failure_events(plant):
     return [low, high, stroke]
 
 
+def _pieces(f, z, t0, t1, breaks, evs, method, rtol, atol):
+    """``z`` integrated over ``[t0, t1]`` in pieces split at ``breaks``, stopped at the first
+    event of ``evs``. Returns ``(z, failure reason or "", time reached, nfev)``."""
+    cuts = [t0] + [b for b in breaks if t0 < b < t1] + [t1]
+    nfev = 0
+    for a, b in zip(cuts[:-1], cuts[1:]):
+        sol = solve_ivp(f, (a, b), z, method=method, rtol=rtol, atol=atol, events=evs)
+        if sol.status not in (0, 1):
+            raise RuntimeError(sol.message)
+        z, nfev = sol.y[:, -1], nfev + sol.nfev
+        if sol.status == 1:
+            fired = [k for k, te in enumerate(sol.t_events) if len(te)]
+            return z, FAILURES[fired[0]], float(sol.t[-1]), nfev
+    return z, "", t1, nfev
+
+
 def rollout(plant, controller, gains, reference, horizon, *, x0=None, c0=None,
             method="DOP853", rtol=1e-10, atol=1e-12, events=False):
     """One closed-loop run with ``solve_ivp`` over ``[0, horizon]``.
 
     ``x0``/``c0`` default to :func:`equilibrium`. The run is integrated in pieces split
     at the reference's breaks (the quintic's jerk jumps at ``move_time``); ``events``
-    stops it at the first failure. Returns a dict: ``iae``, ``isv``, ``failed``,
-    ``t_end``, ``final`` (plant state), ``x0``, ``c0``, ``nfev``.
+    stops it at the located first failure. Returns a dict: ``iae``, ``isv``, ``failed``,
+    ``reason`` (a name of :data:`FAILURES`, "" if none), ``t_end``, ``final`` (plant
+    state), ``x0``, ``c0``, ``nfev``.
     """
     if x0 is None:
         x0, c0_eq = equilibrium(plant, controller, gains, reference.start)
@@ -512,16 +560,49 @@ def rollout(plant, controller, gains, reference, horizon, *, x0=None, c0=None,
     nx, nc = plant.state_size, controller.n_state
     f = closed_loop_field(plant, controller, gains, reference)
     evs = failure_events(plant) if events else None
-    cuts = [0.0] + [b for b in reference.breaks if 0.0 < b < horizon] + [horizon]
-    z, t_end, failed, nfev = np.concatenate([x0, c0, np.zeros(4)]), horizon, False, 0
-    for t0, t1 in zip(cuts[:-1], cuts[1:]):
-        sol = solve_ivp(f, (t0, t1), z, method=method, rtol=rtol, atol=atol, events=evs)
-        if sol.status not in (0, 1):
-            raise RuntimeError(sol.message)
-        z, nfev = sol.y[:, -1], nfev + sol.nfev
-        if sol.status == 1:
-            failed, t_end = True, float(sol.t[-1])
-            break
+    z, reason, t_end, nfev = _pieces(f, np.concatenate([x0, c0, np.zeros(4)]), 0.0, horizon,
+                                     reference.breaks, evs, method, rtol, atol)
     crit = z[nx + nc:]
-    return dict(iae=crit[:2], isv=crit[2:], failed=failed, t_end=t_end, final=z[:nx],
-                x0=x0, c0=c0, nfev=nfev)
+    return dict(iae=crit[:2], isv=crit[2:], failed=bool(reason), reason=reason, t_end=t_end,
+                final=z[:nx], x0=x0, c0=c0, nfev=nfev)
+
+
+def sampled_rollout(plant, controller, gains, reference, horizon, rate, *, x0, c0=None,
+                    method="DOP853", rtol=1e-10, atol=1e-12, events=True, until=None):
+    """One run with the controller sampled at ``rate`` Hz and its force held (zero-order hold).
+
+    ``n = round(horizon * rate)`` samples at ``t_i = i h``, ``h = horizon / n``: at each the
+    controller sees the measurement of the state, gives ``Gamma_i`` and its state's rate
+    ``dc_i``; the plant and the criteria (``|P_d(t) - P|`` with the reference running on
+    between samples, ``Gamma_i^2``) are integrated over ``[t_i, t_i + h]`` under the held
+    ``Gamma_i``, and the controller state advances by forward Euler, ``c + h dc_i``.
+    ``until`` stops the run there (on the same sample grid). Returns the dict of
+    :func:`rollout` (``c0`` the final controller state).
+    """
+    n = int(round(horizon * rate))
+    if n < 1:
+        raise ValueError(f"sample rate {rate} Hz gives no sample over {horizon} s")
+    h, nx = horizon / n, plant.state_size
+    flat = {k: np.asarray(v, float).reshape(2) for k, v in gains.items()}
+    c = np.zeros(controller.n_state) if c0 is None else np.asarray(c0, float)
+    z = np.concatenate([np.asarray(x0, float), np.zeros(4)])
+    evs = failure_events(plant) if events else None
+    reason, t_end, nfev = "", horizon, 0
+    stop = horizon if until is None else until
+    for i in range(n):
+        if i * h >= stop:
+            break
+        gamma, dc = controller.force(flat, plant.measure(z[:nx]), reference(i * h), c)
+
+        def held(t, zz, gamma=gamma):
+            err = reference(t)[0] - plant.pose(zz[:nx])
+            return np.concatenate([plant.field(zz[:nx], gamma), np.abs(err), gamma * gamma])
+
+        z, reason, t_end, k = _pieces(held, z, i * h, min((i + 1) * h, stop), reference.breaks,
+                                      evs, method, rtol, atol)
+        nfev += k
+        if reason:
+            break
+        c = c + h * np.asarray(dc, float)
+    return dict(iae=z[nx:nx + 2], isv=z[nx + 2:], failed=bool(reason), reason=reason,
+                t_end=t_end, final=z[:nx], x0=np.asarray(x0, float), c0=c, nfev=nfev)

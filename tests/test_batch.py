@@ -25,22 +25,52 @@ def _gain_frame():
                          "gamma_x": [40.0, 30.0, 50.0], "gamma_y": [40.0, 45.0, 35.0], "eps": [0.05, 0.08, 0.05]})
 
 
-@pytest.mark.parametrize("plant", ["rigid", "elastic"])
-def test_eval_equals_simulate(plant):
-    table = parse_gain_table(_gain_frame(), "smc-bs")
-    # Payloads make the criteria meaningful (at dm = 0 the loop is exact and IAE is rounding noise).
-    res = evaluate("smc-bs", table, trajectories=("T1", "T4"), dms=(0.3, 0.6), plant=plant, lanes=64)
+# ctc gain rows written by hand, as text (as read from a CSV): every gain different per
+# axis (kd in the both-axes form), one row too weak to hold the payload, one invalid row.
+EVAL_TABLE = {"kp_x": ["300", "150", "9", "-1"], "kp_y": ["420", "260", "12", "300"],
+              "kd": ["30", "22", "3", "30"],
+              "ki_x": ["900", "500", "10", "900"], "ki_y": ["1300", "700", "20", "900"]}
+EVAL_DMS = (0.0, 0.816)
+
+
+def _table_gains(i):
+    """Row i of EVAL_TABLE as ``simulate``'s gain overrides, read from the table itself."""
+    t = EVAL_TABLE
+    return {"kp": [float(t["kp_x"][i]), float(t["kp_y"][i])], "kd": float(t["kd"][i]),
+            "ki": [float(t["ki_x"][i]), float(t["ki_y"][i])]}
+
+
+@pytest.mark.parametrize("plant,traj", [("rigid", "T1"), ("elastic", "T3")])
+def test_eval_equals_simulate(plant, traj):
+    table = parse_gain_table(pd.DataFrame(EVAL_TABLE), "ctc", skip_invalid=True)
+    assert table.valid.tolist() == [True, True, True, False]
+    res = evaluate("ctc", table, trajectories=(traj,), dms=EVAL_DMS, plant=plant, lanes=64)
     rows = res["rows"]
-    assert len(rows) == 3 * 2 * 2
+    assert res["rollouts"] == 3 * len(EVAL_DMS)
+    assert [(r["gain_id"], r["trajectory"], r["dm"]) for r in rows] == \
+        [(i, traj, dm) for i in range(4) for dm in EVAL_DMS]
+    stable = 0
     for row in rows:
-        g = {"k": row["k_x"], "beta": row["beta_x"], "gamma": [row["gamma_x"], row["gamma_y"]],
-             "eps": row["eps_x"]}
-        single = bj.simulate("smc-bs", row["trajectory"], plant=plant, dm=row["dm"], gains=g)
-        assert single.stable == row["stable"]
+        i = row["gain_id"]
+        if i == 3:
+            assert row["failure"] == "skipped" and not row["stable"]
+            continue
+        for k, v in EVAL_TABLE.items():  # the row echoes the table's own values
+            for col in ([f"{k}_x", f"{k}_y"] if k == "kd" else [k]):
+                assert row[col] == float(v[i]), (i, col)
+        single = bj.simulate("ctc", traj, plant=plant, dm=row["dm"], gains=_table_gains(i))
+        assert single.stable == row["stable"], (i, row["dm"], single.failure)
+        assert single.failure == row["failure"]
+        got = [row["iae_x"], row["iae_y"], row["isv_1"], row["isv_2"]]
         if row["stable"]:
+            stable += 1
             # simulate runs through the same batched program: equal to the last bit.
-            assert [row["iae_x"], row["iae_y"], row["isv_1"], row["isv_2"]] == \
-                np.concatenate([single.iae, single.isv]).tolist()
+            assert got == np.concatenate([single.iae, single.isv]).tolist()
+        else:
+            assert got == [float("inf")] * 4
+    # the two design rows hold both payloads, the weak row falls with the payload
+    assert stable >= 4
+    assert not rows[2 * len(EVAL_DMS) + 1]["stable"]
 
 
 def test_eval_refuses_bad_rows_by_row_and_line(tmp_path):

@@ -5,14 +5,16 @@ What is checked, and why each check can fail:
 * The parameterisation of every controller family (default and strict) maps *any* raw
   vector, extreme ones included, to gains whose nominal poles satisfy Re p < 0 and
   |p| <= R (a property test with hypothesis); the pole-placement start round-trips.
-* The objective's gradient (forward mode, and reverse mode in the slow suite) equals
-  central finite differences along random directions; a failed rollout costs a finite
-  penalty with a finite, non-zero gradient that delays the failure.
+* The objective's gradient (forward and reverse mode) equals central finite differences
+  along random directions; a failed rollout costs a finite penalty with a finite,
+  non-zero gradient that delays the failure.
 * A short tune lowers the objective; a tune interrupted after a checkpoint and resumed
   continues the same history as one that was never interrupted.
 * The aggregations (mean, smooth max, CVaR) behave as documented; tuned gains read back.
 
-Everything runs on the rigid plant with two scenarios and shares one compiled objective.
+Everything runs on the rigid plant with two scenarios and shares one compiled objective,
+but for one short run on the elastic plant (its gradient against finite differences, and
+three tuning steps that lower the objective).
 """
 
 from __future__ import annotations
@@ -232,11 +234,29 @@ def test_gradient_matches_finite_differences(problem):
     assert problem.objective.nonfinite_grad_entries == 0
 
 
-@pytest.mark.slow
 def test_reverse_gradient_matches_finite_differences(problem):
     raw = problem.raw0 + np.array([[0.3, -0.2, 0.4], [-0.1, 0.2, -0.3]])
     _fd_check(problem, raw, "reverse", 2, rel=2e-3)
     assert problem.objective.nonfinite_grad_entries == 0
+
+
+@pytest.fixture(scope="module")
+def elastic_problem():
+    cfg = tu.TuneConfig(controller="ctc", plant="elastic", scenarios=(("T2", 0.3),), steps=3,
+                        checkpoint_every=3, grad_mode="forward", lr=0.1)
+    return tu.build_problem(cfg, PARAMS)
+
+
+def test_elastic_gradient_and_short_tune(elastic_problem, tmp_path):
+    """On the elastic plant: the gradient against finite differences, and a short tune."""
+    p = elastic_problem
+    raw = p.raw0 + np.array([[0.2, -0.1, 0.3], [-0.2, 0.1, -0.1]])
+    _fd_check(p, raw, "forward", 4, rel=2e-3)
+    assert p.objective.nonfinite_grad_entries == 0
+    hist = tu.optimise(p, out_dir=tmp_path, progress=False, measure=False)["history"]
+    assert len(hist) == 3 and hist[0]["objective"] == pytest.approx(1.0, rel=1e-6)
+    assert all(np.isfinite(r["objective"]) for r in hist)
+    assert hist[-1]["objective"] < hist[0]["objective"]
 
 
 def test_failure_penalty_is_finite_and_pushes_back(problem):
