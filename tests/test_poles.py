@@ -101,22 +101,29 @@ def fd_jacobian(f, z, h):
     return np.stack(cols, 1)
 
 
+def _loop_field(plant, ctrl, gains, P0, z):
+    """The closed-loop field on (plant state, controller state), the reference held at P0."""
+    loop = bj.ClosedLoop(plant, ctrl, gains, bj.Hold(P0))
+    n = plant.state_size
+    dx, dc, _ = loop.vector_field(0.0, (z[:n], z[n:], jnp.zeros(4)))
+    return jnp.concatenate([dx, dc])
+
+
+# compiled once per plant and controller kind, whatever the pose, gains and parameters
+FIELD = eqx.filter_jit(_loop_field)
+JACOBIAN = eqx.filter_jit(lambda plant, ctrl, gains, P0, z: jax.jacfwd(
+    lambda u: _loop_field(plant, ctrl, gains, P0, u))(z))
+
+
 def library_jacobians(plant, ctrl, gains, P0):
     """The rest state, and the closed-loop Jacobian there by jacfwd and by differences."""
     x, c, flag = EQUILIBRIUM(plant, ctrl, gains, jnp.asarray(P0))
     assert int(flag) == 0
-    loop = bj.ClosedLoop(plant, ctrl, gains, bj.Hold(P0))
-    n = x.shape[0]
-
-    @jax.jit
-    def field(z):
-        dx, dc, _ = loop.vector_field(0.0, (z[:n], z[n:], jnp.zeros(4)))
-        return jnp.concatenate([dx, dc])
-
-    z0 = jnp.concatenate([x, c])
-    assert float(jnp.max(jnp.abs(field(z0)))) < 1e-9  # a rest state indeed
-    A = np.asarray(jax.jacfwd(field)(z0))
-    z = np.asarray(z0)
+    P0 = jnp.asarray(P0, dtype=float)
+    field = lambda z: FIELD(plant, ctrl, gains, P0, jnp.asarray(z))
+    z = np.asarray(jnp.concatenate([x, c]))
+    assert float(jnp.max(jnp.abs(field(z)))) < 1e-9  # a rest state indeed
+    A = np.asarray(JACOBIAN(plant, ctrl, gains, P0, jnp.asarray(z)))
     B = fd_jacobian(field, z, 1e-6 * np.maximum(np.abs(z), 1e-2))
     return z, A, B
 
@@ -189,7 +196,7 @@ def test_rigid_jacobian_equals_reference_model(name):
     """The paper's robot with a payload: nothing is exact, two models must agree."""
     P0, dm = POSES[0], 0.4
     ctrl = bj.make_controller(name, PARAMS)
-    gains = design_gains(ctrl, P0, switching=0.4)
+    gains = design_gains(ctrl, P0, switching=40.0)  # the default switching gain holds dm
     z, A, _ = library_jacobians(bj.RigidPlant(PARAMS, dm), ctrl, gains, P0)
     zr, R = _reference_jacobian(rm.RigidPlant(PARAMS.as_dict(), dm), name, gains, P0)
     np.testing.assert_allclose(z, zr, rtol=1e-8, atol=1e-11)

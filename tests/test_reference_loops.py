@@ -24,6 +24,7 @@ failed member are compared over the library's ``[0, t_lib]``.
 
 from __future__ import annotations
 
+import equinox as eqx
 import numpy as np
 import pytest
 
@@ -32,32 +33,54 @@ import reference_model as rm
 
 PARAMS = bj.paper_params()
 PD = PARAMS.as_dict()
+# The elastic plant at joint damping ratio 0.6: at the paper's 0.3 the loops at omega = 10
+# rad/s started from rest ring up into the low singularity within 0.3 s on most moves.
+P06 = PARAMS.replace(zeta_t=0.6, b_t=bj.calibrate_damping(PARAMS, 0.6))
 HORIZON = 0.3
-RATE = 500.0  # Hz
+RATE = 250.0  # Hz
 QUANTUM = 2e-5  # m
-SOLVER = bj.SolverConfig(rtol=1e-10, atol=1e-13, max_steps=100_000)
+SOLVER = bj.SolverConfig(rtol=1e-10, atol=1e-13, max_steps=100_000, differentiation="forward")
+ROLLOUT = eqx.filter_jit(bj.rollout)
 RTOL = 1e-3
 IAE_FLOOR = 1e-8  # m s
-T_FLOOR = 2e-4  # s
-MOVES = (((-0.02, 0.03), (0.02, 0.04), 0.2), ((0.01, 0.05), (-0.01, 0.035), 0.25))
+T_FLOOR = 1e-3  # s: the library event stops at the end of a step (see above)
+MOVES = (((-0.02, 0.045), (0.02, 0.05), 0.2), ((0.01, 0.05), (-0.01, 0.035), 0.25))
 AXIS_SCALE = np.array([0.9, 1.15])  # per-axis factors on the design gains
 
 
 def _cases():
-    """(controller, plant, friction, measurement, sample rate, quantum, payload of member 0)."""
-    out = []
-    for i, name in enumerate(bj.CONTROLLERS):
-        one, other = ("link", "motor") if i % 2 == 0 else ("motor", "link")
-        dm0 = (0.0, 0.5)[i % 2]
-        out += [(name, "rigid", None, "link", (None, RATE)[i % 2], 0.0, dm0),
-                (name, "elastic", "smooth", one, None, 0.0, 0.5 - dm0),
-                (name, "elastic", "exact", other, RATE, 0.0, dm0)]
-    out += [("pid-joint", "rigid", None, "link", RATE, QUANTUM, 0.3),
-            ("pid-op", "elastic", "smooth", "motor", RATE, QUANTUM, 0.0)]
-    return out
+    """(controller, plant, friction, measurement, sample rate, quantum, payload of member 0).
 
-
-CASES = _cases()
+    The default run has ten (each controller on both plants; across them every option
+    value, quantised encoders included); the slow suite adds the rest of each
+    controller's row, so that every controller meets link and motor measurement, smooth
+    and exact friction, continuous and sampled control on the elastic plant.
+    The design member's payload: 0 or 0.4 kg on the rigid plant, 0.2 kg with link
+    measurement, 0 with motor measurement (the springs' sag under a payload, which the
+    motor encoders do not see, takes the loop into the low singularity).
+    """
+    slow = pytest.mark.slow
+    C = lambda *c, marks=(): pytest.param(c, marks=marks, id=_case_id(c))
+    return [
+        C("pid-joint", "rigid", None, "link", None, 0.0, 0.0),
+        C("pid-joint", "elastic", "exact", "motor", RATE, 0.0, 0.0),
+        C("pid-joint", "elastic", "smooth", "link", None, 0.0, 0.2, marks=slow),
+        C("pid-op", "rigid", None, "link", RATE, QUANTUM, 0.4),
+        C("pid-op", "elastic", "smooth", "link", None, 0.0, 0.2),
+        C("pid-op", "elastic", "exact", "motor", RATE, 0.0, 0.0, marks=slow),
+        C("ctc", "rigid", None, "link", None, 0.0, 0.4),
+        C("ctc", "elastic", "smooth", "motor", None, 0.0, 0.0),
+        C("ctc", "elastic", "exact", "link", RATE, 0.0, 0.2, marks=slow),
+        C("smc", "rigid", None, "link", RATE, 0.0, 0.0),
+        C("smc", "elastic", "exact", "link", RATE, 0.0, 0.2),
+        C("smc", "elastic", "smooth", "motor", None, 0.0, 0.0, marks=slow),
+        C("smc-bs", "rigid", None, "link", None, 0.0, 0.4),
+        C("smc-bs", "elastic", "smooth", "motor", RATE, 0.0, 0.0),
+        C("smc-bs", "elastic", "exact", "link", None, 0.0, 0.2, marks=slow),
+        C("pid-joint", "rigid", None, "link", RATE, QUANTUM, 0.0, marks=slow),
+        C("pid-op", "elastic", "smooth", "motor", RATE, QUANTUM, 0.0, marks=slow),
+        C("smc-bs", "elastic", "smooth", "motor", RATE, QUANTUM, 0.0, marks=slow),
+    ]
 
 
 def _case_id(case):
@@ -65,6 +88,9 @@ def _case_id(case):
     parts = [name, plant] + ([fr, ms] if plant == "elastic" else [])
     parts += ["sampled" if rate else "continuous"] + (["quantised"] if q else [])
     return "-".join(parts)
+
+
+CASES = _cases()
 
 
 def _gains(ctrl, P0, weak):
@@ -84,8 +110,8 @@ def _plants(kind, friction, measurement, quantum, dm):
     if kind == "rigid":
         lib, ref = bj.RigidPlant(PARAMS, dm), rm.RigidPlant(PD, dm)
     else:
-        lib = bj.ElasticPlant(PARAMS, dm, friction=friction, measurement=measurement)
-        ref = rm.ElasticPlant(PD, dm, friction=friction, measurement=measurement)
+        lib = bj.ElasticPlant(P06, dm, friction=friction, measurement=measurement)
+        ref = rm.ElasticPlant(P06.as_dict(), dm, friction=friction, measurement=measurement)
     if quantum:
         lib, ref = bj.SensedPlant(lib, quantum=quantum), rm.QuantisedPlant(ref, quantum)
     return lib, ref
@@ -112,36 +138,30 @@ def _close(name, lib, ref, floor=0.0):
             f"{name}[{i}]: library {lib[i]:.10g}, SciPy reference {ref[i]:.10g}")
 
 
-@pytest.mark.parametrize("case", CASES, ids=[_case_id(c) for c in CASES])
+@pytest.mark.parametrize("case", CASES)
 def test_closed_loop_matches_scipy(case):
     name, kind, friction, measurement, rate, quantum, dm0 = case
     ctrl = bj.make_controller(name, PARAMS)
     members = [(MOVES[0], dm0, False), (MOVES[1], float(PARAMS.dm_paper), True)]
-    libs, refs, gains, trajs = [], [], [], []
     for move, dm, weak in members:
-        lp, rp = _plants(kind, friction, measurement, quantum, dm)
-        libs.append(lp)
-        refs.append(rp)
-        gains.append(_gains(ctrl, move[0], weak))
-        trajs.append(bj.Quintic(*move, HORIZON))
-    out = bj.vmapped_rollout(bj.stack(libs), ctrl, bj.stack(gains), bj.stack(trajs),
-                             start="rest", sample_rate=rate, solver=SOLVER)
-    for j, (move, dm, weak) in enumerate(members):
-        ref = _reference(refs[j], name, gains[j], move, rate)
-        np.testing.assert_allclose(np.asarray(out.state0[j]), ref["x0"], rtol=0, atol=1e-12)
-        code = int(out.failure[j])
-        assert bj.failure_reason(code) == ref["reason"], (j, bj.failure_reason(code), ref)
+        # one compilation per case: both members have the same structure
+        lib_plant, ref_plant = _plants(kind, friction, measurement, quantum, dm)
+        gains = _gains(ctrl, move[0], weak)
+        out = ROLLOUT(lib_plant, ctrl, gains, bj.Quintic(*move, HORIZON), start="rest",
+                      sample_rate=rate, solver=SOLVER)
+        ref = _reference(ref_plant, name, gains, move, rate)
+        np.testing.assert_allclose(np.asarray(out.state0), ref["x0"], rtol=0, atol=1e-12)
+        assert bj.failure_reason(int(out.failure)) == ref["reason"], (weak, ref["t_end"])
         # the design gains hold the move, the weak ones fall (so the failure time is compared)
-        assert ref["failed"] == weak, (j, ref["reason"], ref["t_end"])
-        t_lib = float(out.t_end[j])
+        assert ref["failed"] == weak, (weak, ref["reason"], ref["t_end"])
+        t_lib = float(out.t_end)
         if ref["failed"]:
             assert ref["t_end"] - 1e-12 <= t_lib <= ref["t_end"] * (1 + RTOL) + T_FLOOR, (
                 t_lib, ref["t_end"])
-            ref = _reference(refs[j], name, gains[j], move, rate, until=t_lib)
+            ref = _reference(ref_plant, name, gains, move, rate, until=t_lib)
         else:
             assert t_lib == pytest.approx(HORIZON, abs=1e-12)
-            np.testing.assert_allclose(np.asarray(out.final_state[j]), ref["final"], rtol=1e-4,
+            np.testing.assert_allclose(np.asarray(out.final_state), ref["final"], rtol=1e-4,
                                        atol=1e-8)
-        _close("iae", out.iae[j], ref["iae"], IAE_FLOOR)
-        _close("isv", out.isv[j], ref["isv"])
-
+        _close("iae", out.iae, ref["iae"], IAE_FLOOR)
+        _close("isv", out.isv, ref["isv"])

@@ -66,7 +66,9 @@ def _gains_fn(name, kw):
 # 1. the constraint holds by construction
 # --------------------------------------------------------------------------------------
 @pytest.mark.parametrize("name,kw", VARIANTS, ids=[f"{n}{'-' + '-'.join(k) if k else ''}" for n, k in VARIANTS])
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+# derandomize: the same examples on every run (seeded by the test, not by the clock)
+@settings(max_examples=40, deadline=None, derandomize=True, database=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(data=st.data())
 def test_parameterisation_always_feasible(name, kw, data):
     par, fn = _gains_fn(name, kw)
