@@ -30,7 +30,10 @@ def _gain_frame():
 EVAL_TABLE = {"kp_x": ["300", "150", "9", "-1"], "kp_y": ["420", "260", "12", "300"],
               "kd": ["30", "22", "3", "30"],
               "ki_x": ["900", "500", "10", "900"], "ki_y": ["1300", "700", "20", "900"]}
-EVAL_DMS = (0.0, 0.816)
+EVAL_DMS = (0.0, 0.4)
+# The elastic plant at joint damping ratio 0.6 (at the paper's 0.3 most of these loops ring
+# up); T2, from the top of the workspace, where the design rows hold 0.4 kg.
+EVAL_PARAMS = P.replace(zeta_t=0.6, b_t=bj.calibrate_damping(P, 0.6))
 
 
 def _table_gains(i):
@@ -40,11 +43,13 @@ def _table_gains(i):
             "ki": [float(t["ki_x"][i]), float(t["ki_y"][i])]}
 
 
-@pytest.mark.parametrize("plant,traj", [("rigid", "T1"), ("elastic", "T3")])
-def test_eval_equals_simulate(plant, traj):
+@pytest.mark.parametrize("plant", ["rigid", "elastic"])
+def test_eval_equals_simulate(plant):
+    traj = "T2"
     table = parse_gain_table(pd.DataFrame(EVAL_TABLE), "ctc", skip_invalid=True)
     assert table.valid.tolist() == [True, True, True, False]
-    res = evaluate("ctc", table, trajectories=(traj,), dms=EVAL_DMS, plant=plant, lanes=64)
+    res = evaluate("ctc", table, trajectories=(traj,), dms=EVAL_DMS, plant=plant, params=EVAL_PARAMS,
+                   lanes=64)
     rows = res["rows"]
     assert res["rollouts"] == 3 * len(EVAL_DMS)
     assert [(r["gain_id"], r["trajectory"], r["dm"]) for r in rows] == \
@@ -58,7 +63,8 @@ def test_eval_equals_simulate(plant, traj):
         for k, v in EVAL_TABLE.items():  # the row echoes the table's own values
             for col in ([f"{k}_x", f"{k}_y"] if k == "kd" else [k]):
                 assert row[col] == float(v[i]), (i, col)
-        single = bj.simulate("ctc", traj, plant=plant, dm=row["dm"], gains=_table_gains(i))
+        single = bj.simulate("ctc", traj, params=EVAL_PARAMS, plant=plant, dm=row["dm"],
+                             gains=_table_gains(i))
         assert single.stable == row["stable"], (i, row["dm"], single.failure)
         assert single.failure == row["failure"]
         got = [row["iae_x"], row["iae_y"], row["isv_1"], row["isv_2"]]
@@ -68,8 +74,9 @@ def test_eval_equals_simulate(plant, traj):
             assert got == np.concatenate([single.iae, single.isv]).tolist()
         else:
             assert got == [float("inf")] * 4
-    # the two design rows hold both payloads, the weak row falls with the payload
-    assert stable >= 4
+    # the two design rows hold both payloads (and the weak one the empty robot); the weak
+    # row falls with the payload
+    assert stable >= 5
     assert not rows[2 * len(EVAL_DMS) + 1]["stable"]
 
 
