@@ -29,6 +29,7 @@ import biglide_jax as bj
 PARAMS = bj.paper_params()
 P0 = (0.0, 0.05)
 RATE = 1000.0
+HORIZON = 1.0  # s: both tests share one compiled rollout
 ROLLOUT = eqx.filter_jit(bj.rollout)
 
 
@@ -51,7 +52,7 @@ def _recovered(quantum, noise, horizon):
 
 def test_both_encoders_quantised_in_the_loop():
     quantum = 1e-4
-    q_hat, q_true = _recovered(quantum, 0.0, 0.3)
+    q_hat, q_true = _recovered(quantum, 0.0, HORIZON)
     steps = q_hat / quantum
     np.testing.assert_allclose(steps, np.round(steps), rtol=0, atol=1e-6)
     err = q_hat - q_true
@@ -63,7 +64,7 @@ def test_both_encoders_quantised_in_the_loop():
 
 def test_encoder_noise_statistics_in_the_loop():
     sigma = 2e-5
-    q_hat, q_true = _recovered(0.0, sigma, 1.0)
+    q_hat, q_true = _recovered(0.0, sigma, HORIZON)
     n = q_hat - q_true
     N = n.shape[0]
     for axis in range(2):

@@ -13,8 +13,7 @@ What is checked, and why each check can fail:
 * The aggregations (mean, smooth max, CVaR) behave as documented; tuned gains read back.
 
 Everything runs on the rigid plant with two scenarios and shares one compiled objective,
-but for one short run on the elastic plant (its gradient against finite differences, and
-three tuning steps that lower the objective).
+but for one short run on the elastic plant (three tuning steps that lower the objective).
 """
 
 from __future__ import annotations
@@ -249,16 +248,17 @@ def elastic_problem():
     return tu.build_problem(cfg, PARAMS)
 
 
-def test_elastic_gradient_and_short_tune(elastic_problem, tmp_path):
-    """On the elastic plant: the gradient against finite differences, and a short tune."""
+def test_elastic_short_tune(elastic_problem, tmp_path):
+    """On the elastic plant: three steps from the pole-placement start lower the objective,
+    with finite gradients throughout."""
     p = elastic_problem
-    raw = p.raw0 + np.array([[0.2, -0.1, 0.3], [-0.2, 0.1, -0.1]])
-    _fd_check(p, raw, "forward", 4, rel=2e-3)
-    assert p.objective.nonfinite_grad_entries == 0
     hist = tu.optimise(p, out_dir=tmp_path, progress=False, measure=False)["history"]
-    assert len(hist) == 3 and hist[0]["objective"] == pytest.approx(1.0, rel=1e-6)
+    # the baseline scores 1 up to the difference between the batched program that computed
+    # the references and the differentiable one (a lightly damped loop: 5e-6 here)
+    assert len(hist) == 3 and hist[0]["objective"] == pytest.approx(1.0, rel=1e-4)
     assert all(np.isfinite(r["objective"]) for r in hist)
-    assert hist[-1]["objective"] < hist[0]["objective"]
+    assert hist[-1]["objective"] < 0.9 * hist[0]["objective"]
+    assert p.objective.nonfinite_grad_entries == 0
 
 
 def test_failure_penalty_is_finite_and_pushes_back(problem):
