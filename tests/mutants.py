@@ -153,6 +153,12 @@ def run(mutants, keep: bool = False) -> int:
     try:
         base = work / "baseline"
         _copy(base)
+        # the copy's package must be the one imported (not an installed or editable one)
+        where = subprocess.run([sys.executable, "-c", "import biglide_jax; print(biglide_jax.__file__)"],
+                               cwd=base, env=dict(os.environ, PYTHONPATH=str(base)),
+                               capture_output=True, text=True, check=True).stdout.strip()
+        if not pathlib.Path(where).resolve().is_relative_to(base.resolve()):
+            raise SystemExit(f"the copy imports biglide_jax from {where}, not from {base}")
         firsts = sorted({f for m in mutants for f in m.first})
         t0 = time.perf_counter()
         rc, last = _pytest(base, ["-n0", *firsts], work / "baseline.log")

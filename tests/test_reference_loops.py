@@ -4,22 +4,27 @@ The library's ``rollout`` (diffrax, adaptive Tsit5 at rtol 1e-10) against
 ``benchmarks/reference_model.py`` (MODEL.md written again in NumPy, no ``biglide_jax``)
 under ``scipy.integrate.solve_ivp`` (DOP853, rtol 1e-10), over short moves (0.3 s):
 
-* every controller on the rigid plant and on the elastic plant, each controller meeting
-  link and motor measurement, smooth and exact friction, continuous and sampled control
-  (zero-order hold at 500 Hz; the reference's own ``sampled_rollout``), and encoders
-  quantised inside a sampled loop;
-* per case two members in one compiled call: pole-placement gains scaled differently per
-  axis (so a swapped axis shows), with the payload 0 on some cases (IAE compared at
-  dm = 0 too) and 0.5 kg on the others, and weak gains (omega = 3 rad/s, switching gain
-  2 m/s^2) with the paper's payload, which fall: failure, reason and time are compared.
+* every controller on the rigid plant and on the elastic plant; across the default
+  cases every option value occurs (link and motor measurement, smooth and exact
+  friction, continuous control and control sampled at 250 Hz with zero-order hold,
+  against the reference's own ``sampled_rollout``, and encoders quantised inside a
+  sampled loop); the slow suite completes each controller's set (see ``_cases``);
+* per case two members, one compilation: pole-placement gains scaled differently per
+  axis (so a swapped axis shows) on one move, with the payload 0 on some cases (IAE
+  compared at dm = 0 too) and 0.2 or 0.4 kg on others; and weak gains (omega = 3 rad/s,
+  switching gain 2 m/s^2) with the paper's payload on another move, which fall into the
+  low singularity: failure, reason and time are compared.
 
-Both sides start from their own computation of the plant's rest state with the
-controller state zero. Every criterion agrees within ``RTOL`` = 1e-3 relative, or
-``IAE_FLOOR`` absolute for an IAE (on the rigid plant a model-based law tracks exactly
-and both sides report their truncation error, below 1e-9 m s). The failure time: the
-reference locates the crossing, the library's boolean event stops at the end of the step
-in which it holds, so ``t_ref <= t_lib <= t_ref (1 + RTOL) + T_FLOOR``; the criteria of a
-failed member are compared over the library's ``[0, t_lib]``.
+Both sides start from their own computation of the plant's rest state (springs carrying
+the static load) with the controller state zero. Every criterion agrees within
+``RTOL`` = 1e-3 relative, or ``IAE_FLOOR`` = 1e-8 m s absolute for an IAE (on the rigid
+plant a model-based law tracks exactly and both sides report their own truncation error).
+The failure time: the reference locates the crossing (``solve_ivp`` events); the
+library's event is boolean and stops the solve at the end of the step in which the
+condition first holds (up to 1 ms late here: the sampled solves start each interval
+with a 1 ms step), so ``t_ref <= t_lib <= t_ref (1 + RTOL) + T_FLOOR`` with ``T_FLOOR``
+= 1 ms; the criteria of a failed member are compared over the library's ``[0, t_lib]``
+(the reference integrated to that time on the same sample grid).
 """
 
 from __future__ import annotations
@@ -33,8 +38,9 @@ import reference_model as rm
 
 PARAMS = bj.paper_params()
 PD = PARAMS.as_dict()
-# The elastic plant at joint damping ratio 0.6: at the paper's 0.3 the loops at omega = 10
-# rad/s started from rest ring up into the low singularity within 0.3 s on most moves.
+# The elastic plant at joint damping ratio 0.6 (as in tests/test_reference_field.py and the
+# benchmark): at the paper's 0.3, pid-joint started from rest rings up into the low
+# singularity on these moves.
 P06 = PARAMS.replace(zeta_t=0.6, b_t=bj.calibrate_damping(PARAMS, 0.6))
 HORIZON = 0.3
 RATE = 250.0  # Hz
