@@ -19,12 +19,10 @@ Both sides start from their own computation of the plant's rest state (springs c
 the static load) with the controller state zero. Every criterion agrees within
 ``RTOL`` = 1e-3 relative, or ``IAE_FLOOR`` = 1e-8 m s absolute for an IAE (on the rigid
 plant a model-based law tracks exactly and both sides report their own truncation error).
-The failure time: the reference locates the crossing (``solve_ivp`` events); the
-library's event is boolean and stops the solve at the end of the step in which the
-condition first holds (up to 1 ms late here: the sampled solves start each interval
-with a 1 ms step), so ``t_ref <= t_lib <= t_ref (1 + RTOL) + T_FLOOR`` with ``T_FLOOR``
-= 1 ms; the criteria of a failed member are compared over the library's ``[0, t_lib]``
-(the reference integrated to that time on the same sample grid).
+The failure time: both sides locate the crossing of the limit (``solve_ivp`` events; the
+library by a root-find on its dense output), and agree within ``T_TOL`` = 1e-5 s; the
+criteria of a failed member are compared over the library's ``[0, t_lib]`` (the
+reference integrated to that time on the same sample grid).
 """
 
 from __future__ import annotations
@@ -49,7 +47,7 @@ SOLVER = bj.SolverConfig(rtol=1e-10, atol=1e-13, max_steps=100_000, differentiat
 ROLLOUT = eqx.filter_jit(bj.rollout)
 RTOL = 1e-3
 IAE_FLOOR = 1e-8  # m s
-T_FLOOR = 1e-3  # s: the library event stops at the end of a step (see above)
+T_TOL = 1e-5  # s: both sides locate the crossing (see above)
 MOVES = (((-0.02, 0.045), (0.02, 0.05), 0.2), ((0.01, 0.05), (-0.01, 0.035), 0.25))
 AXIS_SCALE = np.array([0.9, 1.15])  # per-axis factors on the design gains
 
@@ -162,8 +160,7 @@ def test_closed_loop_matches_scipy(case):
         assert ref["failed"] == weak, (weak, ref["reason"], ref["t_end"])
         t_lib = float(out.t_end)
         if ref["failed"]:
-            assert ref["t_end"] - 1e-12 <= t_lib <= ref["t_end"] * (1 + RTOL) + T_FLOOR, (
-                t_lib, ref["t_end"])
+            assert abs(t_lib - ref["t_end"]) <= T_TOL, (t_lib, ref["t_end"])
             ref = _reference(ref_plant, name, gains, move, rate, until=t_lib)
         else:
             assert t_lib == pytest.approx(HORIZON, abs=1e-12)
