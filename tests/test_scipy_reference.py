@@ -217,17 +217,16 @@ def test_rigid_rollout_matches_scipy(law, traj_name, dm, start):
     assert (failure != 0) == ref["failed"], (failure, ref["t_end"])
     if ref["failed"]:
         # Only the cold start of ctc on T1 with the payload falls (into the low
-        # singularity, at t = 0.128 s). The library's boolean event stops the solve at the
-        # end of the step on which y <= y_min first holds (0.7 ms after the crossing),
-        # the reference at the located root. The failure times agree; the criteria,
-        # which grow fast there, are compared over the library's own interval [0, t_end]
-        # (the reference integrated past the crossing to that time, y still > 0).
+        # singularity, at t = 0.128 s). Both sides locate the crossing (the reference by
+        # solve_ivp's event, the library by bisection of its interpolant): the failure
+        # times agree to 1e-5 s, and the criteria, which grow fast there, are compared
+        # over the library's own interval [0, t_end] (the reference integrated to that
+        # time, on the limit too).
         assert bj.failure_reason(failure) == "low_singularity"
         t_lib = float(lib.t_end)
-        assert ref["t_end"] <= t_lib + 1e-9
-        assert t_lib == pytest.approx(ref["t_end"], rel=RTOL_CRITERIA)
+        assert abs(t_lib - ref["t_end"]) < 1e-5
         ref = reference_rollout(law, gains_np, traj, dm, start, t_stop=t_lib)
-        assert 0.0 < ref["final"][1] <= P["y_min"]
+        assert abs(ref["final"][1] - P["y_min"]) < 1e-8
         np.testing.assert_allclose(np.asarray(lib.final_state), ref["final"], rtol=1e-3,
                                    atol=1e-7)
     else:

@@ -33,6 +33,7 @@ import equinox.internal as eqxi
 import jax
 import jax.numpy as jnp
 import optimistix as optx
+from jax.flatten_util import ravel_pytree
 
 from .._errors import ConfigError
 from .._failure import (
@@ -42,6 +43,7 @@ from .._rows import rows, stack_rows
 from ..controllers import AbstractController
 from ..plants import AbstractPlant
 from ..trajectories import AbstractTrajectory, Hold, RefSample
+from ._crossing import bisect_crossing, hermite, rk4_tableau, step_back
 from ._solver import SOLVERS, SolverConfig
 
 __all__ = [
@@ -181,27 +183,55 @@ def initial_state(plant, controller, gains, P0, start: str):
 # The failure time is located at the crossing of the limit, not at the end of the step
 # that crossed it (at a step end the criteria until failure include the part of the step
 # past the limit: 8 % of ISV in a measured case). The forward solve stops at the end of
-# that step, exactly as before; a short solve backwards from there, with a root-finding
-# event (Newton on the dense output), finds the crossing. Root-finding in the forward
-# solve itself would re-interpolate the final state of every member of a vmapped batch
-# in which one member fails, and so change the others in their last bits.
-_EVENT_ROOT = optx.Newton(rtol=1e-10, atol=1e-12)
-_BACK_SPAN = 0.05  # s: how far back the crossing is looked for (a step is shorter)
-_BACK_STEPS = 4096
-
-
-def _margin_fn(plant):
-    def margin(t, y, args, **kwargs):
-        return plant.margin(plant.prepare(), rows(y[0]))
-
-    return margin
+# that step, exactly as before (so vmapped members that do not fail keep every bit); from
+# there, substeps of RK4 backwards find the substep that holds the crossing, and the
+# crossing is bisected on its interpolant (``_crossing.py``). A root-finding event in the
+# forward solve would re-interpolate every member's final state in a batch where one
+# fails; a backward diffrax solve cost half again the compilation of a rollout.
+_BACK_DT = 1e-4  # s
+_BACK_MAX = 1000  # substeps: the crossing is looked for up to 0.1 s back
 
 
 def _event(plant):
-    return diffrax.Event(_margin_fn(plant), direction=False)
+    def margin(t, y, args, **kwargs):
+        return plant.margin(plant.prepare(), rows(y[0]))
+
+    return diffrax.Event(margin, direction=False)
 
 
-def _finish(plant, term, sol, args, t_floor, cfg, sub=None):
+def _locate_back(field, margin, t1, y1, t_floor):
+    """The state and time of the crossing before ``(t1, y1)`` (a state past a limit),
+    found by RK4 substeps of ``_BACK_DT`` backwards; ``(y1, t1, False)`` if none is
+    found within ``_BACK_MAX`` substeps or before ``t_floor``.
+
+    The search is not differentiated (a ``while_loop``); the located state takes the
+    derivative of ``y1``, the step's end, as the driver reported before locating."""
+    z1, unravel = ravel_pytree(y1)
+    f = lambda t, z: ravel_pytree(field(t, unravel(z)))[0]
+    m = lambda z: margin(unravel(z))
+    tab = rk4_tableau()
+    h = jnp.asarray(_BACK_DT, z1.dtype)
+
+    def cond(c):
+        t, z, _, _, _, done, i = c
+        return ~done & (i < _BACK_MAX) & (t - h >= t_floor)
+
+    def body(c):
+        t, z, _, _, _, _, i = c
+        z0, f0, fz = step_back(f, tab, t, h, z)
+        inside = (m(z0) > 0) & jnp.all(jnp.isfinite(z0))
+        return (jnp.where(inside, t, t - h), jnp.where(inside, z, z0), z0, f0, fz, inside, i + 1)
+
+    zeros = jnp.zeros_like(z1)
+    t, z, z0, f0, fz, found, _ = jax.lax.while_loop(
+        cond, body, jax.lax.stop_gradient((t1, z1, zeros, zeros, zeros, jnp.asarray(False), 0)))
+    theta = bisect_crossing(m, lambda th: hermite(z0, f0, z, fz, h, th), t)
+    z_at = jax.lax.stop_gradient(hermite(z0, f0, z, fz, h, theta))
+    y = unravel(z1 + jnp.where(found, z_at - jax.lax.stop_gradient(z1), 0.0))
+    return y, jnp.where(found, t - h + theta * h, t1), found
+
+
+def _finish(plant, term, sol, args, t_floor, sub=None):
     """The final state, time and failure bits of a solve (its ``SaveAt`` sub ``sub``, when
     it has several), with a failure located at the crossing of the limit (see above)."""
     ys, ts = (sol.ys, sol.ts) if sub is None else (sol.ys[sub], sol.ts[sub])
@@ -210,16 +240,11 @@ def _finish(plant, term, sol, args, t_floor, cfg, sub=None):
     fired = jnp.asarray(sol.event_mask) & (plant.failure_flags(y1[0]) != 0)
 
     def back():
-        # going back from outside the limit, the margin crosses zero upwards
-        b = diffrax.diffeqsolve(
-            term, diffrax.Tsit5(), t1, jnp.maximum(t1 - _BACK_SPAN, t_floor), -1e-5, y1,
-            args=args, saveat=diffrax.SaveAt(t1=True),
-            stepsize_controller=diffrax.PIDController(rtol=1e-10, atol=1e-13),
-            adjoint=cfg.make_adjoint(), max_steps=_BACK_STEPS, throw=False,
-            event=diffrax.Event(_margin_fn(plant), root_finder=_EVENT_ROOT, direction=True))
-        found = fired & jnp.asarray(b.event_mask)
-        y = jax.tree.map(lambda a, l: jnp.where(found, l[-1], a), y1, b.ys)
-        return y, jnp.where(found, b.ts[-1], t1)
+        y, t, found = _locate_back(lambda t_, y_: term.vf(t_, y_, args),
+                                   lambda y_: plant.margin(plant.prepare(), rows(y_[0])),
+                                   t1, y1, t_floor)
+        ok = fired & found
+        return jax.tree.map(lambda a, b: jnp.where(ok, b, a), y1, y), jnp.where(ok, t, t1)
 
     y, t = jax.lax.cond(eqxi.unvmap_any(fired), back, lambda: (y1, t1))
     k = plant.prepare()
@@ -272,7 +297,7 @@ def _continuous(loop, x0, c0, flag0, T, cfg, n_save):
     else:
         saveat = diffrax.SaveAt(t1=True)
     sol = _solve(term, y0, 0.0, T, k, cfg, _event(loop.plant), saveat)
-    (xT, _, cost), t_end, flags = _finish(loop.plant, term, sol, k, 0.0, cfg,
+    (xT, _, cost), t_end, flags = _finish(loop.plant, term, sol, k, 0.0,
                                           0 if n_save > 0 else None)
     flags = flag0 | flags
     extra = {}
@@ -297,7 +322,7 @@ def _sampled(loop, x0, c0, flag0, T, rate, cfg, n_save):
         t0 = i * h
         ref, F, dc = loop.outputs(k, t0, rows(x), rows(c))
         sol = _solve(term, (x, cost), t0, t0 + h, (k, F), cfg, event, diffrax.SaveAt(t1=True))
-        (x1, cost1), t1, new = _finish(loop.plant, term, sol, (k, F), t0, cfg)
+        (x1, cost1), t1, new = _finish(loop.plant, term, sol, (k, F), t0)
         alive = flags == 0
         keep = lambda a, b: jnp.where(alive, a, b)
         c1 = c + h * stack_rows(dc) if dc else c

@@ -36,6 +36,7 @@ from .._failure import FLAG_NONFINITE, FLAG_SOLVER
 from .._rows import rows, stack_rows
 from ._adjoint import ADJOINTS, scan_steps
 from ._closedloop import ClosedLoop, Rollout, initial_state, rollout
+from ._crossing import bisect_crossing, hermite, step_back
 from ._solver import SolverConfig
 
 __all__ = ["ADJOINTS", "batch_size", "batched_rollout", "integrate", "normalise_axes",
@@ -62,42 +63,6 @@ def _rk_step(f, a, b, c, need, t, h, Z):
     return Z + h * inc
 
 
-def _hermite(Z0, f0, Z1, f1, h, theta):
-    """The cubic Hermite interpolant of a step of size ``h`` at ``theta`` in [0, 1] (error
-    O(h^4), the order of the stage solutions; Hairer, Norsett & Wanner, *Solving ODEs I*,
-    II.6)."""
-    t2 = theta * theta
-    t3 = t2 * theta
-    return ((2.0 * t3 - 3.0 * t2 + 1.0) * Z0 + ((t3 - 2.0 * t2 + theta) * h) * f0
-            + (3.0 * t2 - 2.0 * t3) * Z1 + ((t3 - t2) * h) * f1)
-
-
-_BISECTIONS = 48  # halvings of the step: 2 ms / 2^48 is far below any tolerance
-
-
-def _step_back(field, tableau, t1, h, Z1):
-    """One step of the Runge-Kutta method from ``(t1, Z1)`` back to ``t1 - h``, and the
-    field at both ends: ``(Z0, f(t0, Z0), f(t1, Z1))``.
-
-    The stages and the final evaluation run in one loop around a single copy of the field
-    (a cold path: a second unrolled copy of the step would double the compilation)."""
-    a, b, c, _ = tableau
-    s = len(b)
-    A = np.zeros((s + 1, s))
-    for i in range(1, s):
-        A[i, :i] = a[i - 1]
-    A[s] = b  # the last evaluation is at the step's end, Z0
-    C = np.array(c + [1.0])
-    A, C = jnp.asarray(A, Z1.dtype), jnp.asarray(C, Z1.dtype)
-
-    def stage(i, K):
-        zi = Z1 - h * jnp.tensordot(A[i], K[:s], axes=1)
-        return K.at[i].set(field(t1 - C[i] * h, zi))
-
-    K = jax.lax.fori_loop(0, s + 1, stage, jnp.zeros((s + 1,) + Z1.shape, Z1.dtype))
-    return Z1 - h * jnp.tensordot(A[s], K[:s], axes=1), K[s], K[0]
-
-
 def _locate_crossings(field, margin, tableau, Z1, t1, h, crossed):
     """The state and time where each ``crossed`` member's margin reached zero, within the
     step of size ``h`` that ended at ``t1`` in state ``Z1``.
@@ -109,26 +74,14 @@ def _locate_crossings(field, margin, tableau, Z1, t1, h, crossed):
     start is not inside the limits (a stiff blow-up) keeps the step's end.
     """
     t0 = t1 - h
-    Z0, f0, f1 = _step_back(field, tableau, t1, h, Z1)
+    Z0, f0, f1 = step_back(field, tableau, t1, h, Z1)
 
     def at(theta):
-        return _hermite(Z0, f0, Z1, f1, h, theta)
+        return hermite(Z0, f0, Z1, f1, h, theta)
 
     ok = crossed & (margin(Z0) > 0) & jnp.all(jnp.isfinite(Z0), axis=0)
 
-    def halve(_, bracket):
-        lo, hi = bracket
-        mid = 0.5 * (lo + hi)
-        inside = margin(at(mid)) > 0
-        return jnp.where(inside, mid, lo), jnp.where(inside, hi, mid)
-
-    # The crossing's position is piecewise constant in the parameters at a fixed
-    # bracket: no derivative flows through the search (one loop body, so XLA compiles it
-    # once). The state and the criteria at the crossing are differentiable through the
-    # interpolant.
-    _, hi = jax.lax.fori_loop(0, _BISECTIONS, halve, jax.lax.stop_gradient(
-        (jnp.zeros_like(t1), jnp.ones_like(t1))))
-    hi = jax.lax.stop_gradient(hi)
+    hi = bisect_crossing(margin, at, t1)
     return jnp.where(ok[None, :], at(hi), Z1), jnp.where(ok, t0 + hi * h, t1)
 
 
