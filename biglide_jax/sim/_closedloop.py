@@ -192,9 +192,15 @@ _BACK_DT = 1e-4  # s
 _BACK_MAX = 1000  # substeps: the crossing is looked for up to 0.1 s back
 
 
+def _plant_constants(args):
+    """The plant's prepared constants from a solve's ``args``: the loop's constants ``k``
+    (continuous control) or ``(k, F)`` (sampled control, the held force beside them)."""
+    return (args[0] if isinstance(args, tuple) else args)["plant"]
+
+
 def _event(plant):
     def margin(t, y, args, **kwargs):
-        return plant.margin(plant.prepare(), rows(y[0]))
+        return plant.margin(_plant_constants(args), rows(y[0]))
 
     return diffrax.Event(margin, direction=False)
 
@@ -237,17 +243,17 @@ def _finish(plant, term, sol, args, t_floor, sub=None):
     ys, ts = (sol.ys, sol.ts) if sub is None else (sol.ys[sub], sol.ts[sub])
     y1 = jax.tree.map(lambda leaf: leaf[-1], ys)
     t1 = ts[-1]
-    fired = jnp.asarray(sol.event_mask) & (plant.failure_flags(y1[0]) != 0)
+    k = _plant_constants(args)
+    fired = jnp.asarray(sol.event_mask) & (plant.flags(k, rows(y1[0])) != 0)
 
     def back():
         y, t, found = _locate_back(lambda t_, y_: term.vf(t_, y_, args),
-                                   lambda y_: plant.margin(plant.prepare(), rows(y_[0])),
+                                   lambda y_: plant.margin(k, rows(y_[0])),
                                    t1, y1, t_floor)
         ok = fired & found
         return jax.tree.map(lambda a, b: jnp.where(ok, b, a), y1, y), jnp.where(ok, t, t1)
 
     y, t = jax.lax.cond(eqxi.unvmap_any(fired), back, lambda: (y1, t1))
-    k = plant.prepare()
     at_limit = jnp.where(fired, plant.nearest_limit(k, rows(y[0])), 0).astype(jnp.int32)
     return y, t, plant.flags(k, rows(y[0])) | at_limit | _solver_flag(sol.result)
 
