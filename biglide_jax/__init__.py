@@ -34,8 +34,8 @@ from .controllers import (
     controller_class, make_controller, payload_demand, switching,
 )
 from .sim import (
-    ADJOINTS, FAILURE_REASONS, FAILURE_TEXT, BatchRunner, ClosedLoop, Rollout, SolverConfig,
-    batched_rollout, cpu_xla_flags, criteria_rows, equilibrium_state, failure_reason,
+    ADAPTIVE, ADJOINTS, ENGINES, FAILURE_REASONS, FAILURE_TEXT, AccuracyContract, BatchRunner,
+    ClosedLoop, Engine, Rollout, SolverConfig, run_members, batched_rollout, cpu_xla_flags, criteria_rows, equilibrium_state, failure_reason,
     initial_state, linearised_eigenvalues, rollout, run_batch, run_stacked, stack,
     vmapped_rollout,
 )

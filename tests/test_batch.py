@@ -227,6 +227,9 @@ def _run_devices(n):
 
 
 def test_sharded_equals_unsharded():
-    one, four = _run_devices(1), _run_devices(4)
-    assert one["devices"] == 1 and four["devices"] == 4
-    assert one["rows"] == four["rows"]
+    # one device per core of the 2-core machine (more devices than cores hung XLA's CPU
+    # runtime in the fast engine's program: sim/_runner.py)
+    one, two = _run_devices(1), _run_devices(2)
+    assert one["devices"] == 1 and two["devices"] == 2
+    assert one["rows"] == two["rows"]
+    assert {r["engine"] for r in one["rows"]} >= {"fixed 2 ms"}

@@ -10,9 +10,15 @@ stderr and exit code 2; no traceback.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
+# JAX has no public test of whether its backends have started (XLA_FLAGS is read then)
+from jax._src.xla_bridge import backends_are_initialized as _jax_started
+
 from .._errors import BiglideError
+from ..sim._runner import cpu_xla_flags
+
 from . import _animate, _bode, _eval, _modes, _params, _reproduce, _simulate, _sweep, _tune
 from ._args import params_parent
 
@@ -32,8 +38,18 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def use_all_cores():
+    """Make each CPU core a JAX device (``cpu_xla_flags``) unless the user set ``XLA_FLAGS``
+    or JAX has already started (in a Python session that computed before calling
+    :func:`main`, the flags could no longer take effect)."""
+    if "XLA_FLAGS" in os.environ or _jax_started():
+        return
+    os.environ["XLA_FLAGS"] = cpu_xla_flags()
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    use_all_cores()
     try:
         return args.func(args)
     except BiglideError as err:

@@ -19,6 +19,7 @@ from ..io._json import jsonable
 from ..io._plotting import FIGURE_FORMATS
 from ..model._params import load_params, paper_params
 from ..sim._closedloop import SOLVERS, STARTS
+from ..sim._engine import ENGINES, Engine
 from ..studies._simulate import FRICTIONS, MEASUREMENTS, PLANTS
 
 EPILOG_POSE = "Negative numbers need '=': --pose=-0.02,0.04 (argparse reads '-0.02' as an option otherwise)."
@@ -134,6 +135,22 @@ def add_solver_options(sp):
     sp.add_argument("--rtol", type=number, default=1e-7, help="adaptive relative tolerance (default 1e-7)")
     sp.add_argument("--atol", type=number, default=1e-10, help="adaptive absolute tolerance (default 1e-10)")
     sp.add_argument("--dt", type=number, help="fixed step (s) instead of adaptive steps")
+
+
+def add_engine_options(sp):
+    """``--engine``, ``--engine-dt``: the fast engine (fixed steps checked per member) or
+    the adaptive path."""
+    sp.add_argument("--engine", default="fast", choices=list(ENGINES),
+                    help="fast: fixed Runge-Kutta steps, each run checked by step doubling against "
+                         "the accuracy contract (criteria within 1e-3) and re-run at half the step, "
+                         "then on the adaptive path, when it misses it (default); adaptive: every "
+                         "run on the adaptive path")
+    sp.add_argument("--engine-dt", type=number, default=Engine.dt, metavar="S",
+                    help=f"the fast engine's base step (default {Engine.dt:g} s)")
+
+
+def engine_arg(args) -> Engine:
+    return Engine(kind=args.engine, dt=args.engine_dt)
 
 
 def add_json_option(sp, help: str = "last stdout line: one JSON object"):

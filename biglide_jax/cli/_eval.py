@@ -12,7 +12,10 @@ from .._errors import ConfigError
 from ..studies._eval import evaluate, parse_gain_table, read_table
 from ..studies._simulate import check_payload
 from ..trajectories._trajectories import paper_trajectory
-from ._args import add_controller_option, add_plant_options, add_progress_option, add_sign_option, load_params_arg
+from ._args import (
+    add_controller_option, add_engine_options, add_plant_options, add_progress_option, add_sign_option,
+    engine_arg, load_params_arg,
+)
 
 TABLE_FORMATS = (".csv", ".parquet")
 
@@ -32,9 +35,10 @@ def add_parser(sub, parents):
     add_plant_options(sp, friction=False)
     add_sign_option(sp)
     sp.add_argument("--lanes", type=int, default=64,
-                    help="rollouts per device per vmapped call (default 64; results are identical for "
-                         "any number of devices at the same --lanes)")
+                    help="adaptive path: rollouts per device per vmapped call (default 64; results are "
+                         "identical for any number of devices at the same --lanes)")
     sp.add_argument("--skip-invalid", action="store_true", help="evaluate the valid rows, mark the others")
+    add_engine_options(sp)
     add_progress_option(sp)
     sp.add_argument("--out", required=True, metavar="FILE", help="results, .csv or .parquet")
     sp.set_defaults(func=cmd_eval)
@@ -72,7 +76,8 @@ def cmd_eval(args) -> int:
     n = int(table.valid.sum()) * len(trajs) * len(dms)
     bar = tqdm(total=n, desc=f"eval {args.controller}", unit="rollout", disable=args.no_progress)
     res = evaluate(args.controller, table, trajectories=trajs, dms=dms, params=p, plant=args.plant,
-                   measurement=args.measure, sign=args.sign, lanes=args.lanes, progress=bar)
+                   measurement=args.measure, sign=args.sign, lanes=args.lanes, progress=bar,
+                   engine=engine_arg(args))
     bar.close()
     write_table(res, args.out)
     info = res.attrs

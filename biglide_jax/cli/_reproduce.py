@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 from ..studies._reproduce import reproduce
-from ._args import add_format_option, add_json_option, add_progress_option, json_line, load_params_arg
+from ._args import (
+    add_engine_options, add_format_option, add_json_option, add_progress_option, engine_arg, json_line,
+    load_params_arg,
+)
 
 
 def add_parser(sub, parents):
@@ -20,6 +23,7 @@ def add_parser(sub, parents):
                     help="add tuned controllers to the comparison (as NAME-tuned): a directory "
                          "written by `biglide tune`, or a directory of them (e.g. results/tune); "
                          "for each plant the tunes made on that plant are preferred")
+    add_engine_options(sp)
     add_format_option(sp)
     add_progress_option(sp)
     add_json_option(sp, "last stdout line: a JSON summary")
@@ -30,7 +34,7 @@ def add_parser(sub, parents):
 def cmd_reproduce(args) -> int:
     summary = reproduce(args.out, load_params_arg(args), progress=not args.no_progress,
                         capacity_iters=args.capacity_iters, tuned=args.tuned,
-                        fig_format=args.fig_format or "png").attrs
+                        fig_format=args.fig_format or "png", engine=engine_arg(args)).attrs
     print(f"wrote {summary['out']}/metrics.csv, metrics_rigid.csv, sensitivity.csv, capacity.csv, "
           f"{summary['figures']} figures and report.md in {summary['seconds']} s")
     print(f"stable runs: elastic {summary['stable_elastic']}/{summary['runs_per_plant']}, "

@@ -16,7 +16,7 @@ from ..studies._simulate import make_trajectory, simulate
 from ..trajectories._trajectories import PAPER_TRAJECTORIES
 from ._args import (
     EPILOG_POSE, add_controller_option, add_dm_option, add_format_option, add_gains_json_option,
-    add_json_option, add_plant_options, add_sign_option, add_solver_options, gains_arg, json_line,
+    add_engine_options, add_json_option, add_plant_options, engine_arg, add_sign_option, add_solver_options, gains_arg, json_line,
     load_params_arg, number, pair,
 )
 
@@ -56,6 +56,7 @@ def add_simulation_options(sp):
     sp.add_argument("--sample-rate", type=number, metavar="HZ",
                     help="sampled controller with zero-order hold (default: continuous)")
     add_solver_options(sp)
+    add_engine_options(sp)
 
 
 def run_from_args(args, n_save: int):
@@ -71,7 +72,8 @@ def run_from_args(args, n_save: int):
     res = simulate(args.controller, traj, params=p, plant=args.plant, dm=args.dm,
                    measurement=args.measure, friction=args.friction, omega=args.omega,
                    gains=gains_arg(args.gains), sign=args.sign, sample_rate=args.sample_rate,
-                   start=args.start, solver=solver, n_save=n_save, allow_fast=args.allow_fast)
+                   start=args.start, solver=solver, n_save=n_save, allow_fast=args.allow_fast,
+                   engine=engine_arg(args))
     name = args.trajectory or f"({traj.P0[0]:g},{traj.P0[1]:g})->({traj.P1[0]:g},{traj.P1[1]:g})"
     return res, name
 
@@ -95,7 +97,8 @@ def cmd_simulate(args) -> int:
             print(f"IAE x = {crit['iae_x']:.6g} m s, IAE y = {crit['iae_y']:.6g} m s, "
                   f"ISV 1 = {crit['isv_1']:.6g} N^2 s, ISV 2 = {crit['isv_2']:.6g} N^2 s")
         else:
-            print(f"UNSTABLE: {crit['failure_text']} at t = {res.t_end:.4f} s")
+            print(f"UNSTABLE: {crit['failure_text']} at t = {res.t_end:.5f} s")
+        print(f"criteria from: {res.engine}")
         for f in (plot, args.save):
             if f:
                 print(f"wrote {f}")

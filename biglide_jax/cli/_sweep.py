@@ -7,7 +7,7 @@ import sys
 
 from ..studies._sweep import DEFAULT_CONFIG, load_config, run_sweep
 from ._args import (
-    add_controller_option, add_format_option, add_gains_json_option, add_json_option, add_progress_option,
+    add_controller_option, add_engine_options, add_format_option, engine_arg, add_gains_json_option, add_json_option, add_progress_option,
     add_sign_option, gains_arg, json_line, load_params_arg,
 )
 
@@ -29,6 +29,7 @@ def add_parser(sub, parents):
                     help="TOML/JSON overrides of the perturbation config; keys: " + ", ".join(DEFAULT_CONFIG))
     sp.add_argument("--chunk", type=int, help="samples per chunk file (default 256)")
     add_sign_option(sp)
+    add_engine_options(sp)
     add_progress_option(sp)
     add_format_option(sp)
     add_json_option(sp, "last stdout line: the summary as JSON")
@@ -45,7 +46,8 @@ def cmd_sweep(args) -> int:
         fmt = args.fig_format or "png"
         summary = run_sweep(args.controller, args.out, samples=args.samples, seed=args.seed,
                             gains=gains_arg(args.gains), config=cfg, params=p,
-                            progress=not args.no_progress, sign=args.sign, fig_format=fmt).attrs
+                            progress=not args.no_progress, sign=args.sign, fig_format=fmt,
+                            engine=engine_arg(args)).attrs
     except KeyboardInterrupt:
         done = len(list(pathlib.Path(args.out, "chunks").glob("part-*.parquet")))
         print(f"biglide sweep: interrupted; {done} finished chunk(s) kept in {args.out}/chunks; "

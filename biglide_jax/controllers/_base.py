@@ -128,6 +128,14 @@ class AbstractController(eqx.Module):
     gains_type: ClassVar[type]
     parameterisation: ClassVar[type | None] = None
     n_state: ClassVar[int] = 0
+    # whether the law switches (sgn(S)): then ``sign = "exact"`` makes it discontinuous
+    uses_sign: ClassVar[bool] = False
+
+    @property
+    def discontinuous(self) -> bool:
+        """True when the force jumps across a switching surface (the exact sign): no fixed
+        step converges there at the order of its method, so the fast engine does not try."""
+        return self.uses_sign and self.sign == "exact"
 
     def __check_init__(self):
         if self.sign not in SIGN_MODES:

@@ -223,6 +223,7 @@ def _smcbs_ok(K, beta, R):
 class SMC(AbstractController):
     """``smc``: classical sliding mode on the nominal model."""
 
+    uses_sign = True
     name = "smc"
     gains_type = SMCGains
     parameterisation = SMCParameterisation
@@ -247,6 +248,7 @@ class SMC(AbstractController):
 class SMCBackstepping(AbstractController):
     """``smc-bs``: the paper's backstepping sliding mode controller."""
 
+    uses_sign = True
     name = "smc-bs"
     gains_type = SMCBSGains
     parameterisation = SMCBSParameterisation

@@ -40,6 +40,26 @@ def cpu_xla_flags(devices: int | None = None, vector_width: int | str | None = "
     return " ".join(flags)
 
 
+def sharded_integrate(plant, controller, gains, traj, *, axes, start, solver, dtype, mesh):
+    """One chunk of members on every device of ``mesh``: the start states (a Newton solve
+    per member, cheap) replicated, then the integration split over the devices along the
+    batch, with no communication at all. Trace it under ``jit``.
+
+    (With more devices than cores, XLA's CPU runtime was seen to hang in this program:
+    4 forced host devices on 2 cores. Use at most one device per core.)"""
+    shared = NamedSharding(mesh, PartitionSpec())
+    x0, c0, flag0 = start_states(plant, controller, gains, traj, axes, start)
+    x0, c0, flag0 = jax.lax.with_sharding_constraint((x0, c0, flag0), shared)
+    spec_b, spec_0 = PartitionSpec("batch"), PartitionSpec()
+    specs = tuple(spec_b if ax == 0 else spec_0 for ax in axes) + (spec_b,) * 3
+
+    def local(plant, gains, traj, x0, c0, flag0):
+        return integrate(plant, controller, gains, traj, x0, c0, flag0, solver, dtype)
+
+    return jax.shard_map(local, mesh=mesh, in_specs=specs, out_specs=spec_b,
+                         check_vma=False)(plant, gains, traj, x0, c0, flag0)
+
+
 class BatchRunner:
     """Run any number of members through :func:`batched_rollout` in fixed-size chunks.
 
@@ -67,18 +87,8 @@ class BatchRunner:
         axes = self.axes
 
         def run(plant, gains, traj):
-            # The start states (a Newton solve per member, cheap) on every device, then the
-            # integration split over the devices along the batch: no communication at all.
-            x0, c0, flag0 = start_states(plant, controller, gains, traj, axes, start)
-            x0, c0, flag0 = jax.lax.with_sharding_constraint((x0, c0, flag0), self._shared)
-            spec_b, spec_0 = PartitionSpec("batch"), PartitionSpec()
-            specs = tuple(spec_b if ax == 0 else spec_0 for ax in axes) + (spec_b,) * 3
-
-            def local(plant, gains, traj, x0, c0, flag0):
-                return integrate(plant, controller, gains, traj, x0, c0, flag0, solver, dtype)
-
-            return jax.shard_map(local, mesh=self.mesh, in_specs=specs, out_specs=spec_b,
-                                 check_vma=False)(plant, gains, traj, x0, c0, flag0)
+            return sharded_integrate(plant, controller, gains, traj, axes=axes, start=start,
+                                     solver=solver, dtype=dtype, mesh=self.mesh)
 
         self._run = jax.jit(run)
         # A single member runs on one device (splitting it would only add overhead).
@@ -110,7 +120,7 @@ class BatchRunner:
 
         return tuple(take(a, ax) for a, ax in zip(args, self.axes))
 
-    def __call__(self, plant, gains, trajectory, n: int | None = None) -> dict:
+    def __call__(self, plant, gains, trajectory, n: int | None = None, progress=None) -> dict:
         args = (plant, gains, trajectory)
         if n is None:
             n = batch_size(args, self.axes)
@@ -121,4 +131,10 @@ class BatchRunner:
             hi = min(lo + size, n)
             outs.append((hi - lo, run(*self._chunk(args, lo, hi, size))))
         keys = ("iae", "isv", "failure", "t_end", "state0", "final_state")
-        return {k: np.concatenate([np.asarray(getattr(o, k))[:m] for m, o in outs]) for k in keys}
+        parts = {k: [] for k in keys}
+        for m, o in outs:  # collected in order, as the chunks finish
+            for k in keys:
+                parts[k].append(np.asarray(getattr(o, k))[:m])
+            if progress is not None:
+                progress.update(m)
+        return {k: np.concatenate(v) for k, v in parts.items()}

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from ..controllers import DEFAULT_OMEGA, make_controller
-from ..sim._batch import run_batch
+from ..sim._batch import stack
+from ..sim._engine import run_members
 from ..sim._closedloop import SolverConfig
 from ..trajectories._trajectories import PAPER_TRAJECTORIES, paper_trajectory
 from ._simulate import make_plant
@@ -13,10 +14,10 @@ from ._simulate import make_plant
 
 def payload_capacity(params, kind, name, *, dm_max, iters=6, measurement="link",
                      omega=DEFAULT_OMEGA, progress=None, gains=None, sign="tanh",
-                     solver=SolverConfig(), counter=None):
+                     solver=SolverConfig(), engine="fast", counter=None):
     """Per trajectory, the largest dm in [0, dm_max] tracked stably (-1: unstable at 0).
 
-    ``gains`` maps trajectory names to gain sets (default: pole placement at ``omega`` for
+    Runs on ``engine`` (:func:`~biglide_jax.sim.run_members`). ``gains`` maps trajectory names to gain sets (default: pole placement at ``omega`` for
     each of T1-T4, at its start pose); ``counter[0]``, if given, counts the rollouts.
     Batched trisection: each round evaluates two interior points for all trajectories in
     one batch, shrinking each bracket threefold. Assumes stability is monotone in the
@@ -32,7 +33,8 @@ def payload_capacity(params, kind, name, *, dm_max, iters=6, measurement="link",
 
     def stable(dms):
         plants = [make_plant(params, kind, d, measurement=measurement) for d in dms]
-        out = run_batch(plants, ctrl, g + g, trajs + trajs, progress=progress, solver=solver)
+        out = run_members(stack(plants), ctrl, stack(g + g), stack(trajs + trajs), engine=engine,
+                          progress=progress, solver=solver)
         if counter is not None:
             counter[0] += 2 * n
         return out["failure"] == 0

@@ -21,7 +21,7 @@ import pandas as pd
 from .._errors import GainError
 from ..controllers import controller_class, make_controller
 from ..model._params import Params, paper_params
-from ..sim._batch import run_stacked
+from ..sim._engine import engine_labels, run_members
 from ..sim._closedloop import SolverConfig, failure_reason
 from ..trajectories._trajectories import paper_trajectory
 from ._simulate import make_plant
@@ -126,13 +126,18 @@ def _bad_value(raw, key):
 def evaluate(controller: str, table: GainTable, *, trajectories=("T1", "T2", "T3", "T4"),
              dms=(0.0, 0.816), params: Params | None = None, plant: str = "elastic",
              measurement: str = "link", sign: str = "tanh", start: str = "equilibrium",
-             solver: SolverConfig = SolverConfig(), lanes: int = 64, progress=None) -> pd.DataFrame:
-    """Every valid gain row x trajectory x payload in chunked, sharded, vmapped calls.
+             solver: SolverConfig = SolverConfig(), lanes: int = 64, engine="fast",
+             progress=None) -> pd.DataFrame:
+    """Every valid gain row x trajectory x payload in chunked, sharded, batched calls, on
+    ``engine`` (:func:`~biglide_jax.sim.run_members`: "fast", fixed steps verified per
+    member against the accuracy contract, or "adaptive"; ``solver`` and ``lanes`` are the
+    adaptive path's).
 
     Returns a DataFrame with one row per (gain row, trajectory, dm), in that order:
     ``gain_id`` (int), ``trajectory`` (str), ``dm`` (float), the gains ``KEY_x, KEY_y``,
     the criteria (float; ``inf`` when the run failed, NaN when skipped), ``stable``
-    (bool) and ``failure`` (str; ``skipped`` for an invalid gain row). ``frame.attrs``
+    (bool), ``failure`` (str; ``skipped`` for an invalid gain row) and ``engine`` (str: the
+    verified fixed step, e.g. "fixed 2 ms", or "adaptive"; "" when skipped). ``frame.attrs``
     holds ``seconds``, ``rollouts`` and ``marginal_rollouts_per_s``.
     """
     params = paper_params() if params is None else params
@@ -155,8 +160,9 @@ def evaluate(controller: str, table: GainTable, *, trajectories=("T1", "T2", "T3
 
     t0 = time.perf_counter()
     timer = _Timer(progress)
-    out = run_stacked(plants, ctrl, gains, traj_b, lanes=lanes, start=start, solver=solver,
-                      progress=timer) if n else None
+    out = run_members(plants, ctrl, gains, traj_b, engine=engine, lanes=lanes, start=start,
+                      solver=solver, progress=timer) if n else None
+    labels = engine_labels(engine, out["engine"]) if n else []
     seconds = time.perf_counter() - t0
 
     result_rows = []
@@ -170,7 +176,7 @@ def evaluate(controller: str, table: GainTable, *, trajectories=("T1", "T2", "T3
                         row[f"{k}_{a}"] = float(table.values[k][i, j])
                 if not table.valid[i]:
                     row.update(iae_x=math.nan, iae_y=math.nan, isv_1=math.nan, isv_2=math.nan,
-                               stable=False, failure="skipped")
+                               stable=False, failure="skipped", engine="")
                 else:
                     j = by_member[(i, t, d)]
                     code = int(out["failure"][j])
@@ -178,10 +184,10 @@ def evaluate(controller: str, table: GainTable, *, trajectories=("T1", "T2", "T3
                     val = lambda v: float(v) if ok else math.inf
                     row.update(iae_x=val(out["iae"][j, 0]), iae_y=val(out["iae"][j, 1]),
                                isv_1=val(out["isv"][j, 0]), isv_2=val(out["isv"][j, 1]),
-                               stable=ok, failure=failure_reason(code))
+                               stable=ok, failure=failure_reason(code), engine=labels[j])
                 result_rows.append(row)
     types = {"gain_id": "int64", "trajectory": "str", "dm": "float64",
-             **{c: "float64" for c in gain_columns(gtype.KEYS)}, **CRITERIA_TYPES}
+             **{c: "float64" for c in gain_columns(gtype.KEYS)}, **CRITERIA_TYPES, "engine": "str"}
     return typed_frame(result_rows, types, dict(seconds=seconds, rollouts=n,
                                                 marginal_rollouts_per_s=timer.marginal_rate()))
 

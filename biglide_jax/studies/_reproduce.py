@@ -31,7 +31,8 @@ from ..controllers import CONTROLLERS, DEFAULT_OMEGA, DEFAULT_SWITCHING_GAIN, ma
 from ..io._plotting import capacity_figure, check_format, criteria_bars, response_figure
 from ..model._params import Params, paper_params
 from ..plants._modes import calibrate_damping, modes
-from ..sim._batch import criteria_rows, run_batch
+from ..sim._batch import criteria_rows, stack
+from ..sim._engine import run_members
 from ..sim._closedloop import SolverConfig, linearised_eigenvalues
 from ..trajectories._trajectories import PAPER_TRAJECTORIES, paper_trajectory
 from ._capacity import payload_capacity
@@ -52,8 +53,10 @@ def _with_zeta(params: Params, zeta: float) -> Params:
 
 
 def study(params, kind, controllers, trajectories, dms, *, measurement="link", gains=None,
-          omega=DEFAULT_OMEGA, progress=None, solver=SolverConfig()):
-    """Criteria rows and time series for controllers x trajectories x dms on one plant."""
+          omega=DEFAULT_OMEGA, progress=None, solver=SolverConfig(), n_save=N_SAVE, engine="fast"):
+    """Criteria rows and time series (``n_save`` samples each; none with 0) for controllers
+    x trajectories x dms on one plant, on ``engine`` (the adaptive path when series are
+    asked for: :func:`~biglide_jax.sim.run_members`)."""
     rows, series = [], {}
     for name in controllers:
         ctrl = make_controller(name, params)
@@ -61,11 +64,13 @@ def study(params, kind, controllers, trajectories, dms, *, measurement="link", g
         trajs = [paper_trajectory(t) for t, _ in members]
         plants = [make_plant(params, kind, dm, measurement=measurement) for _, dm in members]
         g = [gains[name] if gains else ctrl.default_gains(omega, tr.start) for tr in trajs]
-        out = run_batch(plants, ctrl, g, trajs, n_save=N_SAVE, progress=progress, solver=solver)
+        out = run_members(stack(plants), ctrl, stack(g), stack(trajs), n_save=n_save,
+                          progress=progress, solver=solver, engine=engine)
         for i, ((t, dm), row) in enumerate(zip(members, criteria_rows(out))):
             rows.append(dict(controller=name, trajectory=t, dm=dm, **row))
-            series[(name, t, dm)] = dict(ts=out["ts"][i], P=out["P"][i], P_ref=out["P_ref"][i],
-                                         force=out["force"][i], failure=row["failure"])
+            if n_save > 0:
+                series[(name, t, dm)] = dict(ts=out["ts"][i], P=out["P"][i], P_ref=out["P_ref"][i],
+                                             force=out["force"][i], failure=row["failure"])
     return rows, series
 
 
@@ -177,7 +182,8 @@ def _tuned_study(params, kind, tuned: dict, trajs, dms, *, progress=None):
 
 
 def reproduce(out_dir="results/reproduce", params: Params | None = None, *, progress: bool = True,
-              capacity_iters: int = 6, tuned=None, fig_format: str = "png") -> pd.DataFrame:
+              capacity_iters: int = 6, tuned=None, fig_format: str = "png",
+              engine="fast") -> pd.DataFrame:
     """Run the whole study and write its files into ``out_dir``.
 
     Returns the runs of the comparison on both plants as a DataFrame (``plant``,
@@ -190,6 +196,9 @@ def reproduce(out_dir="results/reproduce", params: Params | None = None, *, prog
     directories); its controllers join the comparison as ``NAME-tuned`` (one gain set for
     all trajectories) on both plants, in the metrics, figures, payload capacity and a
     report section against their pole-placement baselines.
+
+    ``engine`` runs the studies whose time series are not plotted (the sensitivity study,
+    the payload capacity; :func:`~biglide_jax.sim.run_members`).
     """
     check_format(fig_format)
     t_start = time.perf_counter()
@@ -224,19 +233,20 @@ def reproduce(out_dir="results/reproduce", params: Params | None = None, *, prog
             if meas == "link" and abs(zeta - float(params.zeta_t)) < 1e-15:
                 rows = rows_e
             else:
-                rows, _ = study(pz, "elastic", ctrls, trajs, dms, measurement=meas, progress=bar)
+                rows, _ = study(pz, "elastic", ctrls, trajs, dms, measurement=meas, progress=bar,
+                                n_save=0, engine=engine)
             sens_rows += [dict(zeta=zeta, measurement=meas, b_t=float(pz.b_t), **r) for r in rows]
     _write_csv(out / "sensitivity.csv", sens_rows,
                ["zeta", "measurement", "b_t"] + METRIC_COLUMNS + ["t_end"])
 
     cap_traj = {kind: {c: payload_capacity(params, kind, c, dm_max=dm_max, iters=capacity_iters,
-                                           progress=bar) for c in ctrls}
+                                           progress=bar, engine=engine) for c in ctrls}
                 for kind in ("elastic", "rigid")}
     for kind in ("elastic", "rigid"):
         for name, (g, _) in tuned[kind].items():
             cap_traj[kind][name + TUNED_SUFFIX] = payload_capacity(
                 params, kind, name, dm_max=dm_max, iters=capacity_iters, progress=bar,
-                gains={t: g for t in trajs})
+                gains={t: g for t in trajs}, engine=engine)
     bar.close()
     cap = {kind: {c: min(v.values()) for c, v in d.items()} for kind, d in cap_traj.items()}
     with open(out / "capacity.csv", "w", newline="") as fh:

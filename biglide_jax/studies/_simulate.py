@@ -18,7 +18,8 @@ from ..controllers import DEFAULT_OMEGA, check_omega, make_controller
 from ..model._kinematics import check_pose
 from ..model._params import Params, paper_params
 from ..plants import FRICTIONS, MEASUREMENTS, PLANTS, check_payload, make_plant
-from ..sim._batch import run_batch
+from ..sim._batch import run_batch, stack
+from ..sim._engine import engine_labels, run_members
 from ..sim._closedloop import FAILURE_TEXT, STARTS, SolverConfig, failure_reason
 from ..trajectories._trajectories import AbstractTrajectory, Quintic, check_reference, paper_trajectory
 
@@ -72,13 +73,14 @@ class SimResult:
     P: np.ndarray | None = None
     P_ref: np.ndarray | None = None
     force: np.ndarray | None = None
+    engine: str = "adaptive"  # what gave the criteria: a verified fixed step, or adaptive
 
     def criteria(self) -> dict:
         """The criteria; ``None`` where the rollout failed (partial values kept apart)."""
         ok = self.stable
         out = dict(iae_x=float(self.iae[0]) if ok else None, iae_y=float(self.iae[1]) if ok else None,
                    isv_1=float(self.isv[0]) if ok else None, isv_2=float(self.isv[1]) if ok else None,
-                   stable=ok, failure=self.failure, t_end=self.t_end)
+                   stable=ok, failure=self.failure, t_end=self.t_end, engine=self.engine)
         if not ok:
             out["failure_text"] = "; ".join(FAILURE_TEXT[r] for r in self.failure.split("+"))
             out["until_failure"] = dict(iae_x=float(self.iae[0]), iae_y=float(self.iae[1]),
@@ -91,8 +93,12 @@ def simulate(controller: str = "smc-bs", trajectory: str | AbstractTrajectory = 
              measurement: str = "link", friction: str = "smooth", omega: float = DEFAULT_OMEGA,
              gains: Mapping | None = None, sign: str = "tanh", sample_rate: float | None = None,
              start: str = "equilibrium", solver: SolverConfig = SolverConfig(), n_save: int = 0,
-             allow_fast: bool = False) -> SimResult:
+             allow_fast: bool = False, engine="fast") -> SimResult:
     """Simulate one closed loop by names, with every input validated first.
+
+    The criteria and failure come from ``engine`` (:func:`~biglide_jax.sim.run_members`:
+    the fast engine verifies its fixed step against the accuracy contract, or falls back
+    to the adaptive path); the time series (``n_save`` > 0) from the adaptive path.
 
     >>> r = simulate("ctc", "T2", plant="rigid", dm=0.3)
     >>> r.stable, r.criteria()["iae_y"]  # doctest: +SKIP
@@ -107,15 +113,18 @@ def simulate(controller: str = "smc-bs", trajectory: str | AbstractTrajectory = 
     # The controllers use the nominal model: the same parameters, no payload.
     ctrl = make_controller(controller, params, sign)
     g = make_gains(ctrl, traj.start, omega=omega, overrides=gains, allow_fast=allow_fast)
-    # Through the batched path, so a single run equals the same member of any batch
-    # (biglide eval) to the last bit; see run_stacked.
-    r = run_batch([pl], ctrl, [g], [traj], start=start, sample_rate=sample_rate, solver=solver,
-                  n_save=n_save)
+    # Through the batched engine, so a single run equals the same member of any batch
+    # (biglide eval) to the last bit; see run_members.
+    r = run_members(stack([pl]), ctrl, stack([g]), stack([traj]), engine=engine, start=start,
+                    sample_rate=sample_rate, solver=solver)
     code = int(r["failure"][0])
     series = {}
     if n_save > 0:
-        series = {k: r[k][0] for k in ("ts", "P", "P_ref", "force")}
+        s = run_batch([pl], ctrl, [g], [traj], start=start, sample_rate=sample_rate, solver=solver,
+                      n_save=n_save)
+        series = {k: s[k][0] for k in ("ts", "P", "P_ref", "force")}
     return SimResult(controller=controller, iae=r["iae"][0], isv=r["isv"][0],
                      stable=code == 0, failure=failure_reason(code), t_end=float(r["t_end"][0]),
-                     gains=g.as_dict(), poles=ctrl.poles(g, traj.start), **series)
+                     gains=g.as_dict(), poles=ctrl.poles(g, traj.start),
+                     engine=engine_labels(engine, r["engine"])[0], **series)
 

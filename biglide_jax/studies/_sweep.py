@@ -15,6 +15,7 @@ k_t +-20 %, friction (Gfs and Gfc by one factor, so Gfc <= Gfs holds; b by anoth
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -40,7 +41,7 @@ from ..io._json import jsonable as _jsonable
 from ..io._plotting import check_format, new_figure, save_figure
 from ..model._params import PARAM_NAMES, Params, paper_params
 from ..plants import SensedPlant
-from ..sim._batch import run_stacked
+from ..sim._engine import as_engine, engine_labels, run_members
 from ..sim._closedloop import failure_reason
 from ..trajectories._trajectories import PAPER_TRAJECTORIES, paper_trajectory
 from ._simulate import make_gains, make_plant
@@ -141,9 +142,9 @@ def sample_parameters(params: Params, cfg: dict, seed: int, start: int, stop: in
     return out
 
 
-def _manifest(controller, gains, samples, seed, cfg, params) -> dict:
+def _manifest(controller, gains, samples, seed, cfg, params, engine) -> dict:
     return dict(version=1, controller=controller, gains=gains, samples=int(samples), seed=int(seed),
-                config=cfg, params=params.as_dict())
+                config=cfg, params=params.as_dict(), engine=dataclasses.asdict(as_engine(engine)))
 
 
 def _check_manifest(path: pathlib.Path, manifest: dict):
@@ -168,11 +169,11 @@ def _check_manifest(path: pathlib.Path, manifest: dict):
 
 def run_sweep(controller: str, out_dir, *, samples: int, seed: int = 0, gains: dict | None = None,
               config: dict | None = None, params: Params | None = None, progress: bool = True,
-              sign: str = "tanh", fig_format: str = "png") -> pd.DataFrame:
-    """Run (or resume) a sweep into ``out_dir``.
+              sign: str = "tanh", fig_format: str = "png", engine="fast") -> pd.DataFrame:
+    """Run (or resume) a sweep into ``out_dir`` on ``engine`` (:func:`~biglide_jax.sim.run_members`).
 
     Returns the results (the DataFrame of ``results.parquet``: one row per sample and
-    trajectory, the sampled parameters, the criteria, ``stable`` and ``failure``), with
+    trajectory, the sampled parameters, the criteria, ``stable``, ``failure``, ``t_end`` and ``engine``), with
     the summary of ``summary.json`` in ``frame.attrs``. The figures are written as
     ``fig_format`` (png, pdf or svg).
     """
@@ -183,7 +184,8 @@ def run_sweep(controller: str, out_dir, *, samples: int, seed: int = 0, gains: d
     cfg = load_config(None, config or {})
     out = pathlib.Path(out_dir)
     (out / "chunks").mkdir(parents=True, exist_ok=True)
-    _check_manifest(out / "manifest.json", _manifest(controller, gains or {}, samples, seed, cfg, params))
+    _check_manifest(out / "manifest.json", _manifest(controller, gains or {}, samples, seed, cfg, params,
+                                                         engine))
 
     ctrl = make_controller(controller, params, sign)
     trajs = [paper_trajectory(t) for t in cfg["trajectories"]]
@@ -218,7 +220,7 @@ def run_sweep(controller: str, out_dir, *, samples: int, seed: int = 0, gains: d
                                                         cfg["noise_rate"], k))(plants, keys)
         traj_b = jax.tree.map(lambda x: x[tidx], stacked_traj)
         gain_b = jax.tree.map(lambda x: x[tidx], stacked_gain)
-        res = run_stacked(plants, ctrl, gain_b, traj_b)
+        res = run_members(plants, ctrl, gain_b, traj_b, engine=engine)
         frame = {"sample": np.repeat(np.arange(lo, hi), nt),
                  "trajectory": np.array(cfg["trajectories"])[tidx]}
         for k in SAMPLED:
@@ -231,6 +233,7 @@ def run_sweep(controller: str, out_dir, *, samples: int, seed: int = 0, gains: d
         frame["stable"] = ok
         frame["failure"] = [failure_reason(f) for f in res["failure"]]
         frame["t_end"] = res["t_end"]
+        frame["engine"] = engine_labels(engine, res["engine"])
         tmp = fname.with_suffix(".tmp")
         pd.DataFrame(frame).to_parquet(tmp, index=False)
         os.replace(tmp, fname)

@@ -1,0 +1,254 @@
+r"""The engine under every command: fixed steps where they are verified, adaptive elsewhere.
+
+:func:`run_members` runs stacked members (plants x gains x trajectories) and returns the
+same arrays as :func:`~biglide_jax.sim.run_stacked`, the adaptive diffrax path, with
+``engine="fast"`` (the default) reaching them by the fixed-step batch driver
+(:func:`~biglide_jax.sim._fixedstep.integrate`, batch-last, on every device) under an
+**accuracy contract checked per member**:
+
+1. **Step doubling.** Every member is integrated with the base step :math:`h` and with
+   :math:`2h`. For an explicit Runge-Kutta method of order :math:`p \ge 1` in its
+   asymptotic range, :math:`C_h - C = O(h^p)`, so the difference
+   :math:`|C_h - C_{2h}| \approx (2^p - 1)\,|C_h - C|` bounds the error of the finer
+   result with a margin of :math:`2^p - 1` (31 for Tsit5). The member's result at
+   :math:`h` is *accepted* when, for each criterion :math:`C` (IAE_x, IAE_y, ISV_1,
+   ISV_2),
+
+   .. math:: |C_h - C_{2h}| \le r\,|C_h| + a_C,
+
+   with :math:`r` = ``contract.rtol`` (1e-3) and :math:`a_C` an absolute floor for
+   criteria at solver-noise level (IAE of an unloaded rigid computed-torque run), and the
+   failure bits agree and the failure times differ by at most ``contract.t_tol`` (1e-5 s).
+   A stiff member (a boundary layer past the method's stability limit, the exact sign)
+   never passes: at :math:`2h` it blows up or its criteria jump.
+2. **Refinement.** A member that fails the check is run again at :math:`h/2` and checked
+   against its :math:`h` result, and so on ``refinements`` times.
+3. **Fallback.** A member still unverified, and every member of a batch that the fixed-step
+   driver cannot run (sampled control, time series asked for) or that the check cannot
+   verify, runs on the adaptive diffrax path (``solver``), the reference the tests compare
+   against. The check cannot verify a discontinuous law (the exact sign,
+   ``controller.discontinuous``): at fixed steps the force chatters across the switching
+   surface with an energy (ISV) that does not shrink with the step, so :math:`C_h` and
+   :math:`C_{2h}` can agree with each other and not with the solution (measured: ISV 100
+   times the converged one, both steps agreeing).
+
+Every member reports which path gave its numbers (``engine``: 0 for :math:`h`, :math:`k`
+for :math:`h/2^k`, -1 for adaptive) and its step-doubling estimate (``error``: the
+largest :math:`|C_h - C_{2h}| / (r|C_h| + a_C)`, at most 1 when accepted; NaN when
+adaptive).
+
+**Determinism.** The fixed-step driver is elementwise along the batch and always runs
+calls of ``lanes`` members per device (the last padded), the adaptive path likewise
+(:func:`~biglide_jax.sim.run_stacked`); which members fall back depends on each member's
+own numbers only. So a member's result is the same bit for bit whatever batch it is in,
+the chunking and the number of devices (``tests/test_engine.py``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import equinox as eqx
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from .._errors import ConfigError
+from ._batch import LANES, METRIC_KEYS, run_stacked
+from ._runner import sharded_integrate
+from ._solver import SOLVERS, SolverConfig
+
+__all__ = ["ADAPTIVE", "ENGINES", "FAST", "AccuracyContract", "Engine", "as_engine", "engine_labels",
+           "run_members"]
+
+ENGINES = ("fast", "adaptive")
+
+
+@dataclasses.dataclass(frozen=True)
+class AccuracyContract:
+    """What every criterion the fast engine reports is checked against (module doc).
+
+    ``iae_floor`` (m s) and ``isv_floor`` (N^2 s) are the absolute floors: an IAE under
+    1e-7 m s is solver noise next to the 1e-5-1e-3 m s of tracking runs, and the ISV of
+    any run that moves the robot is above 1e-2 N^2 s.
+    """
+
+    rtol: float = 1e-3
+    iae_floor: float = 1e-7
+    isv_floor: float = 1e-6
+    t_tol: float = 1e-5
+
+    def __post_init__(self):
+        for name in ("rtol", "iae_floor", "isv_floor", "t_tol"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
+                raise ConfigError(f"accuracy contract {name} = {v!r} must be a finite number >= 0")
+
+    def floors(self):
+        return np.array([self.iae_floor] * 2 + [self.isv_floor] * 2)
+
+
+@dataclasses.dataclass(frozen=True)
+class Engine:
+    """Which engine runs a batch: ``kind`` "fast" (fixed steps under the accuracy
+    contract, the default) or "adaptive" (diffrax, adaptive steps, every member).
+
+    ``method`` and ``dt`` are the fast engine's Runge-Kutta method and base step (Tsit5,
+    2 ms: most tracking runs pass at the first level); ``refinements`` is how many times a
+    member is re-run at half the step before it falls back to the adaptive path;
+    ``lanes`` the members per device per call.
+    """
+
+    kind: str = "fast"
+    method: str = "tsit5"
+    dt: float = 2e-3
+    refinements: int = 2
+    lanes: int = 256
+    contract: AccuracyContract = AccuracyContract()
+
+    def __post_init__(self):
+        if self.kind not in ENGINES:
+            raise ConfigError(f"unknown engine {self.kind!r}; allowed: {', '.join(ENGINES)}")
+        if self.method not in SOLVERS:
+            raise ConfigError(f"unknown method {self.method!r} for the fast engine; allowed: "
+                              f"{', '.join(SOLVERS)}")
+        if not (isinstance(self.dt, (int, float)) and np.isfinite(self.dt) and self.dt > 0):
+            raise ConfigError(f"fast engine step dt = {self.dt!r} must be a number > 0")
+        if not (isinstance(self.refinements, int) and 0 <= self.refinements <= 6):
+            raise ConfigError(f"refinements = {self.refinements!r} must be an integer in 0..6")
+        if not (isinstance(self.lanes, int) and self.lanes >= 1):
+            raise ConfigError(f"lanes = {self.lanes!r} must be a positive integer")
+
+
+FAST = Engine()
+ADAPTIVE = Engine(kind="adaptive")
+
+
+def as_engine(engine) -> Engine:
+    """``engine`` as an :class:`Engine` (a name: that kind with the default settings)."""
+    if isinstance(engine, Engine):
+        return engine
+    if isinstance(engine, str):
+        return Engine(kind=engine)
+    raise ConfigError(f"engine {engine!r}: give 'fast', 'adaptive' or an Engine")
+
+
+# The controller is an argument (its arrays traced, the rest static), so that every
+# controller of one structure shares the compiled program of a step size: the capacity
+# search and reproduce call the engine many times.
+_sharded = eqx.filter_jit(sharded_integrate)
+
+
+def _fixed_pass(args, controller, start, method, h, lanes, progress=None):
+    """Members ``args = (plants, gains, trajectories)`` (stacked, NumPy) at fixed step ``h``,
+    in calls of ``lanes`` members per device, the last padded with copies of its first."""
+    devices = jax.local_devices()
+    mesh = Mesh(np.array(devices), ("batch",))
+    shared = NamedSharding(mesh, PartitionSpec())
+    solver = SolverConfig(solver=method, dt=h)
+    n = int(jax.tree.leaves(args[0])[0].shape[0])
+    size = lanes * len(devices)
+    outs = []
+    for lo in range(0, n, size):
+        hi = min(lo + size, n)
+        idx = np.concatenate([np.arange(lo, hi), np.full(size - (hi - lo), lo)])
+        p, g, t = (jax.device_put(_take(a, idx), shared) for a in args)
+        outs.append((hi - lo, _sharded(p, controller, g, t, axes=(0, 0, 0), start=start,
+                                       solver=solver, dtype=None, mesh=mesh)))
+    parts = {k: [] for k in METRIC_KEYS}
+    for m, o in outs:
+        for k in METRIC_KEYS:
+            parts[k].append(np.asarray(getattr(o, k))[:m])
+        if progress is not None:
+            progress.update(m)
+    return {k: np.concatenate(v) for k, v in parts.items()}
+
+
+def engine_labels(engine, levels) -> list[str]:
+    """Each member's ``engine`` code as text: "fixed 2 ms" (the step that was verified),
+    or "adaptive"."""
+    eng = as_engine(engine)
+    return ["adaptive" if int(v) < 0 else f"fixed {eng.dt * 1e3 / 2 ** int(v):g} ms"
+            for v in np.asarray(levels)]
+
+
+def _take(tree, idx):
+    return jax.tree.map(lambda x: np.asarray(x)[idx], tree)
+
+
+def _criteria(out):
+    return np.concatenate([out["iae"], out["isv"]], axis=1)
+
+
+def _check(fine, coarse, contract: AccuracyContract):
+    """Per member: (accepted, error ratio) of the fine result against the coarse one."""
+    cf, cc = _criteria(fine), _criteria(coarse)
+    scale = contract.rtol * np.abs(cf) + contract.floors()
+    with np.errstate(invalid="ignore", over="ignore"):
+        ratio = np.max(np.abs(cf - cc) / scale, axis=1)
+    same_flags = fine["failure"] == coarse["failure"]
+    t_ok = np.abs(fine["t_end"] - coarse["t_end"]) <= contract.t_tol
+    ok = same_flags & t_ok & np.isfinite(ratio) & (ratio <= 1.0)
+    return ok, np.where(np.isfinite(ratio), ratio, np.inf)
+
+
+def run_members(plants, controller, gains, trajectories, *, engine="fast",
+                start: str = "equilibrium", sample_rate=None,
+                solver: SolverConfig = SolverConfig(), n_save: int = 0, lanes: int = LANES,
+                progress=None) -> dict:
+    """Run stacked members on ``engine`` (module doc); ``solver`` and ``lanes`` are the
+    adaptive path's (its settings and members per device per call).
+
+    Returns numpy arrays keyed ``iae``, ``isv``, ``failure``, ``t_end``, ``engine`` and
+    ``error`` (and the time series of :func:`~biglide_jax.sim.run_stacked` when
+    ``n_save`` > 0, which the adaptive path gives).
+    """
+    eng = as_engine(engine)
+    if (eng.kind == "adaptive" or sample_rate is not None or n_save > 0
+            or getattr(controller, "discontinuous", False)):
+        out = run_stacked(plants, controller, gains, trajectories, start=start,
+                          sample_rate=sample_rate, solver=solver, n_save=n_save, lanes=lanes,
+                          progress=progress)
+        n = len(out["failure"])
+        out["engine"] = np.full(n, -1, np.int32)
+        out["error"] = np.full(n, np.nan)
+        return out
+
+    args = (plants, gains, trajectories)
+    n = int(jax.tree.leaves(plants)[0].shape[0])
+    if n == 0:
+        raise ConfigError("run_members needs at least one member")
+    args = tuple(jax.tree.map(np.asarray, a) for a in args)
+    run = lambda h, idx, bar=None: _fixed_pass(tuple(_take(a, idx) for a in args), controller,
+                                               start, eng.method, h, eng.lanes, bar)
+    every = np.arange(n)
+    coarse = run(2.0 * eng.dt, every)
+    fine = run(eng.dt, every, progress)
+    out = {k: np.array(fine[k]) for k in METRIC_KEYS}
+    ok, err = _check(fine, coarse, eng.contract)
+    out["engine"] = np.where(ok, 0, -1).astype(np.int32)
+    out["error"] = err.copy()
+
+    # Members not yet verified, and their last result (the coarse side of the next check).
+    pending = np.flatnonzero(~ok)
+    last = {k: v[pending] for k, v in fine.items()}
+    h = eng.dt
+    for level in range(1, eng.refinements + 1):
+        if pending.size == 0:
+            break
+        h = h / 2.0
+        finer = run(h, pending)
+        ok, err = _check(finer, last, eng.contract)
+        for k in METRIC_KEYS:
+            out[k][pending[ok]] = finer[k][ok]
+        out["engine"][pending[ok]] = level
+        out["error"][pending] = err
+        last = {k: v[~ok] for k, v in finer.items()}
+        pending = pending[~ok]
+    if pending.size:
+        p, g, t = (_take(a, pending) for a in args)
+        ref = run_stacked(p, controller, g, t, start=start, solver=solver, lanes=lanes)
+        for k in METRIC_KEYS:
+            out[k][pending] = ref[k]
+        out["error"][pending] = np.nan
+    return out

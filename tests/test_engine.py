@@ -1,0 +1,161 @@
+"""The fast engine's accuracy contract, checked per member against a converged reference.
+
+Each batch mixes members the fixed steps handle with members they do not: a stiff
+boundary layer (smc-bs with gamma = 200 m/s^2, eps = 0.05 m/s: a slope of 4,000 1/s, past
+explicit Runge-Kutta's stability limit at 2 ms), the exact sign, gains at the pole bound
+and members that fail. Every member's criteria, failure bits and failure time must match
+the adaptive reference at rtol 1e-10 (criteria to 1e-3 plus the contract's floors, times
+to 1e-5 s), whichever path the engine took for it; and the stiff member must not have
+been reported from the base step (a fast engine that never falls back would pass the
+easy members only).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import numpy as np
+import pytest
+
+import biglide_jax as bj
+from biglide_jax.sim._engine import AccuracyContract, Engine, _check, run_members
+
+PARAMS = bj.paper_params()
+# at joint damping ratio 0.6 smc-bs tracks T1-T4 on the elastic plant (at the default 0.3
+# it is linearly unstable there and every run fails)
+P06 = PARAMS.replace(zeta_t=0.6, b_t=bj.calibrate_damping(PARAMS, 0.6))
+TIGHT = bj.SolverConfig(rtol=1e-10, atol=1e-13, max_steps=400000)
+CONTRACT = AccuracyContract()
+T1 = bj.paper_trajectory("T1")
+T3 = bj.paper_trajectory("T3")
+
+
+def _assert_meets_contract(out, ref, label):
+    assert np.array_equal(out["failure"], ref["failure"]), (label, out["failure"], ref["failure"])
+    np.testing.assert_allclose(out["t_end"], ref["t_end"], rtol=0, atol=1e-5, err_msg=label)
+    got = np.concatenate([out["iae"], out["isv"]], axis=1)
+    want = np.concatenate([ref["iae"], ref["isv"]], axis=1)
+    tol = CONTRACT.rtol * np.abs(want) + CONTRACT.floors()
+    bad = np.abs(got - want) > tol
+    assert not bad.any(), (label, np.argwhere(bad), got[bad], want[bad])
+
+
+def _run_both(plants, ctrl, gains, trajs, start="equilibrium"):
+    args = (bj.stack(plants), ctrl, bj.stack(gains), bj.stack(trajs))
+    out = run_members(*args, start=start)
+    ref = bj.run_stacked(*args, start=start, solver=TIGHT)
+    return out, ref
+
+
+@pytest.fixture(scope="module")
+def smc_bs_elastic():
+    ctrl = bj.make_controller("smc-bs", PARAMS)
+    g0 = ctrl.default_gains(10.0, T1.start)
+    stiff = eqx.tree_at(lambda g: (g.gamma, g.eps), g0, (g0.gamma * 0 + 200.0, g0.eps * 0 + 0.05))
+    bound = ctrl.default_gains(float(ctrl.model.omega_r) / 2, T3.start)
+    members = [
+        (bj.ElasticPlant(P06, 0.0), g0, T1, "easy"),
+        (bj.ElasticPlant(P06, 0.0), stiff, T1, "stiff"),
+        (bj.ElasticPlant(P06, 0.0), bound, T3, "pole bound"),
+        (bj.ElasticPlant(P06, 0.816), g0, T1, "payload"),
+        (bj.ElasticPlant(PARAMS, 0.0), g0, T1, "fails (zeta 0.3)"),
+    ]
+    out, ref = _run_both([m[0] for m in members], ctrl, [m[1] for m in members],
+                         [m[2] for m in members])
+    return members, out, ref
+
+
+def test_mixed_batch_meets_the_contract_on_the_elastic_plant(smc_bs_elastic):
+    members, out, ref = smc_bs_elastic
+    _assert_meets_contract(out, ref, [m[3] for m in members])
+    assert out["failure"][:4].tolist() == [0, 0, 0, 0] and out["failure"][4] != 0
+    assert out["engine"][0] == 0  # the easy member is verified at the base step
+    assert out["engine"][1] != 0  # the stiff one is not: its 4 ms check step is unstable
+    coarse = jax.tree.map(np.asarray, eqx.filter_jit(bj.batched_rollout)(
+        members[1][0], bj.make_controller("smc-bs", PARAMS), bj.stack([members[1][1]]), T1,
+        in_axes=(None, 0, None), solver=bj.SolverConfig(dt=2 * Engine.dt)))
+    assert (coarse.failure[0] != 0
+            or not np.allclose(coarse.isv[0], ref["isv"][1], rtol=CONTRACT.rtol))
+    assert np.all(np.isnan(out["error"][out["engine"] < 0]))
+    assert np.all(out["error"][out["engine"] == 0] <= 1.0)
+
+
+def test_exact_sign_runs_on_the_adaptive_path():
+    # A discontinuous law is not verifiable by step doubling (module doc of sim/_engine.py):
+    # its members go to the adaptive path, bit for bit what run_stacked gives. (There the
+    # step size collapses at the switching surface and the run is flagged "solver", as
+    # is the adaptive reference at rtol 1e-10: no number is reported as converged.)
+    ctrl = bj.make_controller("smc-bs", PARAMS, "exact")
+    assert ctrl.discontinuous and not bj.make_controller("smc-bs", PARAMS, "sat").discontinuous
+    g0 = ctrl.default_gains(10.0, T1.start)
+    args = (bj.stack([bj.RigidPlant(PARAMS, 0.0)]), ctrl, bj.stack([g0]), bj.stack([T1]))
+    out, ref = run_members(*args), bj.run_stacked(*args)
+    assert out["engine"].tolist() == [-1]
+    for k in ("iae", "isv", "failure", "t_end"):
+        np.testing.assert_array_equal(out[k], ref[k])
+
+
+def test_failure_time_located_through_the_engine():
+    # the case of tests/test_failure_time.py: the crossing at 0.34348 s (SciPy, MuJoCo)
+    p06 = PARAMS.replace(zeta_t=0.6, b_t=bj.calibrate_damping(PARAMS, 0.6))
+    move = bj.Quintic((-0.03, 0.035), (0.02, 0.05), 1.0, 2.0)
+    ctrl = bj.make_controller("ctc", PARAMS)
+    g = ctrl.default_gains(10.0, move.start)
+    out, ref = _run_both([bj.ElasticPlant(p06, 0.2), bj.ElasticPlant(p06, 0.0)], ctrl, [g, g],
+                         [move, move], start="rest")
+    _assert_meets_contract(out, ref, "ctc failure")
+    assert out["failure"][0] == 1 and out["failure"][1] == 0
+    assert abs(out["t_end"][0] - 0.34348) < 1e-5
+
+
+def test_a_member_does_not_depend_on_its_batch(smc_bs_elastic):
+    members, out, _ = smc_bs_elastic
+    ctrl = bj.make_controller("smc-bs", PARAMS)
+    for i in (0, 1):
+        alone = run_members(bj.stack([members[i][0]]), ctrl, bj.stack([members[i][1]]),
+                            bj.stack([members[i][2]]))
+        for k in ("iae", "isv", "failure", "t_end", "engine"):
+            np.testing.assert_array_equal(alone[k][0], out[k][i], err_msg=f"member {i}, {k}")
+    # another batch: the members reversed, one twice, the padding different
+    order = [4, 3, 2, 1, 0, 1]
+    other = run_members(bj.stack([members[i][0] for i in order]), ctrl,
+                        bj.stack([members[i][1] for i in order]),
+                        bj.stack([members[i][2] for i in order]))
+    for j, i in enumerate(order):
+        for k in ("iae", "isv", "failure", "t_end", "engine"):
+            np.testing.assert_array_equal(other[k][j], out[k][i], err_msg=f"member {i}, {k}")
+
+
+def test_adaptive_engine_is_the_adaptive_path():
+    ctrl = bj.make_controller("ctc", PARAMS)
+    g = ctrl.default_gains(10.0, T1.start)
+    args = (bj.stack([bj.RigidPlant(PARAMS, 0.3)]), ctrl, bj.stack([g]), bj.stack([T1]))
+    out = run_members(*args, engine="adaptive")
+    ref = bj.run_stacked(*args)
+    for k in ("iae", "isv", "failure", "t_end"):
+        np.testing.assert_array_equal(out[k], ref[k])
+    assert out["engine"][0] == -1
+
+
+def test_check_accepts_within_the_contract_only():
+    base = dict(iae=np.array([[1e-3, 2e-3]] * 4), isv=np.array([[10.0, 20.0]] * 4),
+                failure=np.zeros(4, np.int32), t_end=np.full(4, 2.0))
+    other = {k: v.copy() for k, v in base.items()}
+    other["iae"][1, 0] *= 1 + 2e-3  # past rtol
+    other["isv"][2, 1] *= 1 + 5e-4  # within
+    other["failure"][3] = 1  # a failure on one side only
+    ok, ratio = _check(base, other, CONTRACT)
+    assert ok.tolist() == [True, False, True, False]
+    assert ratio[0] == 0.0
+    assert ratio[1] == pytest.approx(2e-6 / (1e-3 * 1e-3 + CONTRACT.iae_floor))
+    nan = {k: v.copy() for k, v in base.items()}
+    nan["isv"][0, 0] = np.nan
+    assert not _check(nan, base, CONTRACT)[0][0]
+
+
+@pytest.mark.parametrize("bad", [dict(kind="fastest"), dict(dt=-1e-3), dict(dt=float("nan")),
+                                 dict(refinements=-1), dict(method="euler"), dict(lanes=0)])
+def test_bad_engine_settings_are_refused(bad):
+    with pytest.raises(bj.ConfigError) as err:
+        Engine(**bad)
+    assert str(list(bad.values())[0])[:4] in str(err.value)
