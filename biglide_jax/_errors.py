@@ -19,3 +19,11 @@ class GainError(BiglideError):
 
 class ConfigError(BiglideError):
     """An unknown name (controller, trajectory, option) or a malformed setting."""
+
+
+class OutputError(BiglideError):
+    """An output file or directory cannot be written (not writable, disk full)."""
+
+
+class ClusterError(BiglideError):
+    """A Dask cluster cannot be reached, or lost a chunk more often than it allows."""

@@ -43,9 +43,12 @@ MAX_LINES = 600
 
 # Imports inside a function or class body, {(module, imported module): why}. Only an
 # optional heavy dependency earns one (its import cost is paid only by the code that needs
-# it); the package has none at present, so any such import fails the test until it is
-# listed here with its reason.
-FUNCTION_IMPORTS: dict[tuple[str, str], str] = {}
+# it); any other such import fails the test until it is listed here with its reason.
+FUNCTION_IMPORTS: dict[tuple[str, str], str] = {
+    ("biglide_jax.studies._dask", "distributed"): "optional (the `dask` extra) and heavy: loaded only "
+                                                  "by a run given --scheduler or --workers",
+    ("biglide_jax.studies._dask", "dask"): "comes with distributed, for its config, on the same runs only",
+}
 
 # Module-level imports under ``try``/``if``: fallbacks for a dependency that depends on the
 # Python version or is optional, {(module, imported module): why}.
@@ -58,6 +61,7 @@ GUARDED_IMPORTS = {
                                               "reports CMA-ES as n/a",
     ("biglide_jax.io._animate", "imageio_ffmpeg"): "optional (the `video` extra): the ffmpeg binary "
                                                   "MP4 needs; GIF is written without it",
+    ("biglide_jax.io._files", "fcntl"): "POSIX only: the lock of a sweep's directory (not taken on Windows)",
 }
 
 # The package starts no process and builds no native code: that is the benchmark harness's

@@ -148,3 +148,42 @@ def add_format_option(sp):
     """``--format png|pdf|svg``: the format of the command's figures."""
     sp.add_argument("--format", dest="fig_format", choices=list(FIGURE_FORMATS),
                     help="figure format (default: the figure file's suffix, else png)")
+
+
+def positive_int(text: str) -> int:
+    """A whole number >= 1."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} must be at least 1")
+    return v
+
+
+def add_cluster_options(sp, unit: str = "chunk"):
+    """``--scheduler ADDRESS`` or ``--workers N`` (one of them): run the ``unit``s on Dask."""
+    group = sp.add_argument_group(
+        "Dask cluster (optional; needs `pip install 'biglide-jax[dask]'`)",
+        f"Without these options the command runs in this process. With one of them each {unit} "
+        "is a task that a Dask worker computes; this process writes the results, identical byte "
+        "for byte to an in-process run. A worker that dies has its task rerun elsewhere. "
+        "See README.md, 'Scaling out'.")
+    both = group.add_mutually_exclusive_group()
+    both.add_argument("--scheduler", metavar="ADDRESS",
+                      help="connect to a running Dask scheduler, e.g. tcp://10.0.0.5:8786, started "
+                           "with `dask scheduler`, its workers with `dask worker ADDRESS --nworkers 1 "
+                           "--nthreads 1` (one per machine or GPU)")
+    both.add_argument("--workers", type=positive_int, metavar="N",
+                      help="start a local cluster of N worker processes (one thread each) for this "
+                           "run, and stop it at the end")
+
+
+class ExamplesFormatter(argparse.HelpFormatter):
+    """argparse's formatter, except that a text with line breaks (a list of examples) is
+    printed as written instead of refilled into one paragraph."""
+
+    def _fill_text(self, text, width, indent):
+        if "\n" in text:
+            return "\n".join(indent + line for line in text.splitlines())
+        return super()._fill_text(text, width, indent)

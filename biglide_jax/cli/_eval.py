@@ -9,10 +9,14 @@ import pandas as pd
 from tqdm.auto import tqdm
 
 from .._errors import ConfigError
-from ..studies._eval import evaluate, parse_gain_table, read_table
+from ..io._files import output_error
+from ..studies._eval import CLUSTER_CHUNK, evaluate, parse_gain_table, read_table
 from ..studies._simulate import check_payload
 from ..trajectories._trajectories import paper_trajectory
-from ._args import add_controller_option, add_plant_options, add_progress_option, add_sign_option, load_params_arg
+from ._args import (
+    ExamplesFormatter, add_cluster_options, add_controller_option, add_plant_options, add_progress_option,
+    add_sign_option, load_params_arg, positive_int,
+)
 
 TABLE_FORMATS = (".csv", ".parquet")
 
@@ -23,7 +27,11 @@ def add_parser(sub, parents):
         description="Evaluate every row of a gain table (CSV or Parquet; one column per gain key, "
                     "'k' for both axes or 'k_x', 'k_y' per axis) on every trajectory and payload in "
                     "batched, chunked, vmapped calls. The whole file is validated first.",
-        epilog="example: biglide eval --controller smc-bs --gains gains.csv --out results.csv",
+        epilog="examples:\n  biglide eval --controller smc-bs --gains gains.csv --out results.csv\n"
+               "  biglide eval --controller smc-bs --gains gains.csv --workers 4 --out results.csv\n"
+               "  biglide eval --controller smc-bs --gains gains.csv --scheduler tcp://HOST:8786 "
+               "--out results.csv",
+        formatter_class=ExamplesFormatter,
     )
     add_controller_option(sp, default=None)
     sp.add_argument("--gains", required=True, metavar="FILE", help="gain table, .csv or .parquet")
@@ -36,6 +44,10 @@ def add_parser(sub, parents):
                          "any number of devices at the same --lanes)")
     sp.add_argument("--skip-invalid", action="store_true", help="evaluate the valid rows, mark the others")
     add_progress_option(sp)
+    add_cluster_options(sp, "block of --chunk rollouts")
+    sp.add_argument("--chunk", type=positive_int, default=CLUSTER_CHUNK, metavar="N",
+                    help=f"rollouts per cluster task with --scheduler/--workers (default {CLUSTER_CHUNK}; "
+                         "no effect in-process)")
     sp.add_argument("--out", required=True, metavar="FILE", help="results, .csv or .parquet")
     sp.set_defaults(func=cmd_eval)
     return sp
@@ -52,10 +64,13 @@ def write_table(frame, path):
     """A result table (DataFrame or rows) as .csv or .parquet, by the suffix of ``path``."""
     path = _check_out(path)
     frame = pd.DataFrame(frame)
-    if path.suffix.lower() == ".parquet":
-        frame.to_parquet(path, index=False)
-    else:
-        frame.to_csv(path, index=False)
+    try:
+        if path.suffix.lower() == ".parquet":
+            frame.to_parquet(path, index=False)
+        else:
+            frame.to_csv(path, index=False)
+    except OSError as err:
+        raise output_error(path, err) from None
 
 
 def cmd_eval(args) -> int:
@@ -72,7 +87,8 @@ def cmd_eval(args) -> int:
     n = int(table.valid.sum()) * len(trajs) * len(dms)
     bar = tqdm(total=n, desc=f"eval {args.controller}", unit="rollout", disable=args.no_progress)
     res = evaluate(args.controller, table, trajectories=trajs, dms=dms, params=p, plant=args.plant,
-                   measurement=args.measure, sign=args.sign, lanes=args.lanes, progress=bar)
+                   measurement=args.measure, sign=args.sign, lanes=args.lanes, progress=bar,
+                   scheduler=args.scheduler, workers=args.workers, chunk=args.chunk)
     bar.close()
     write_table(res, args.out)
     info = res.attrs

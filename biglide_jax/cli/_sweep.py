@@ -5,9 +5,11 @@ from __future__ import annotations
 import pathlib
 import sys
 
+from .._errors import OutputError
 from ..studies._sweep import DEFAULT_CONFIG, load_config, run_sweep
 from ._args import (
-    add_controller_option, add_format_option, add_gains_json_option, add_json_option, add_progress_option,
+    ExamplesFormatter, add_cluster_options, add_controller_option, add_format_option, add_gains_json_option,
+    add_json_option, add_progress_option,
     add_sign_option, gains_arg, json_line, load_params_arg,
 )
 
@@ -17,9 +19,14 @@ def add_parser(sub, parents):
         "sweep", parents=parents, help="Monte Carlo robustness sweep over perturbed plants",
         description="Sample N perturbed plants (masses +-10%%, payload in [0, 0.816] kg, k_t +-20%%, "
                     "friction and damping +-30%%; see --config) and run the controller on each across "
-                    "T1-T4. Deterministic given --seed; Ctrl-C keeps the finished chunks and rerunning "
-                    "the same command resumes.",
-        epilog="example: biglide sweep --controller smc-bs --samples 2000 --seed 1 --out results/sweep",
+                    "T1-T4. Deterministic given --seed; Ctrl-C (or a crash) keeps the finished chunks "
+                    "and rerunning the same command resumes, recomputing any chunk that does not match "
+                    "its checksum. One sweep at a time per --out directory.",
+        epilog="examples:\n  biglide sweep --controller smc-bs --samples 2000 --seed 1 --out results/sweep\n"
+               "  biglide sweep --controller smc-bs --samples 2000 --seed 1 --workers 4 --out results/sweep\n"
+               "  biglide sweep --controller smc-bs --samples 2000 --seed 1 --scheduler tcp://HOST:8786 "
+               "--out results/sweep",
+        formatter_class=ExamplesFormatter,
     )
     add_controller_option(sp, default=None)
     add_gains_json_option(sp)
@@ -31,6 +38,7 @@ def add_parser(sub, parents):
     add_sign_option(sp)
     add_progress_option(sp)
     add_format_option(sp)
+    add_cluster_options(sp, "chunk")
     add_json_option(sp, "last stdout line: the summary as JSON")
     sp.add_argument("--out", required=True, metavar="DIR", help="output directory (resumed if it holds "
                                                                "a sweep of the same command)")
@@ -45,12 +53,18 @@ def cmd_sweep(args) -> int:
         fmt = args.fig_format or "png"
         summary = run_sweep(args.controller, args.out, samples=args.samples, seed=args.seed,
                             gains=gains_arg(args.gains), config=cfg, params=p,
-                            progress=not args.no_progress, sign=args.sign, fig_format=fmt).attrs
+                            progress=not args.no_progress, sign=args.sign, fig_format=fmt,
+                            scheduler=args.scheduler, workers=args.workers).attrs
     except KeyboardInterrupt:
         done = len(list(pathlib.Path(args.out, "chunks").glob("part-*.parquet")))
         print(f"biglide sweep: interrupted; {done} finished chunk(s) kept in {args.out}/chunks; "
               "rerun the same command to resume", file=sys.stderr)
         return 130
+    except OutputError as err:
+        done = len(list(pathlib.Path(args.out, "chunks").glob("part-*.parquet")))
+        print(f"biglide sweep: error: {err}; {done} finished chunk(s) kept in {args.out}/chunks: make room "
+              "or fix the permissions, then rerun the same command to resume", file=sys.stderr)
+        return 2
     print(f"wrote {args.out}/results.parquet ({summary['rollouts']} rollouts), summary.json, "
           f"criteria.{fmt}, failure_map.{fmt}; failure rate {summary['failure_rate']:.3f}; "
           f"marginal throughput {summary['marginal_rollouts_per_s']:.0f} rollouts/s this run")

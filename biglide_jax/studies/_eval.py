@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import pathlib
+import sys
 import time
 
 import equinox as eqx
@@ -17,13 +18,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pandas as pd
+from tqdm.auto import tqdm
 
-from .._errors import GainError
+from .._errors import ConfigError, GainError
 from ..controllers import controller_class, make_controller
 from ..model._params import Params, paper_params
 from ..sim._batch import run_stacked
 from ..sim._closedloop import SolverConfig, failure_reason
 from ..trajectories._trajectories import paper_trajectory
+from ._dask import check_cluster_options, cluster_client, map_chunks
 from ._simulate import make_plant
 from ._table import CRITERIA_TYPES, typed_frame
 
@@ -123,10 +126,48 @@ def _bad_value(raw, key):
     return None
 
 
+@dataclasses.dataclass
+class EvalTask:
+    """What a worker needs to run any members of one evaluation (small and picklable)."""
+
+    controller: str
+    params: Params
+    trajectories: tuple
+    dms: tuple
+    plant: str
+    measurement: str
+    sign: str
+    start: str
+    solver: SolverConfig
+    lanes: int
+
+
+def eval_members(task: EvalTask, gain_values: dict, ti, di, progress=None) -> dict:
+    """Run the members (gains ``gain_values[key][j]`` on trajectory ``ti[j]`` at payload
+    ``dms[di[j]]``): the work of a whole in-process evaluation, or of one task on a Dask
+    worker; :func:`run_stacked`'s arrays."""
+    ctrl = make_controller(task.controller, task.params, task.sign)
+    gtype = ctrl.gains_type
+    n = len(ti)
+    gains = gtype(**{k: jnp.asarray(gain_values[k]) for k in gtype.KEYS})
+    trajs = [paper_trajectory(t) for t in task.trajectories]
+    stacked_traj = jax.tree.map(lambda *xs: jnp.stack(xs), *trajs)
+    traj_b = jax.tree.map(lambda x: x[np.asarray(ti)], stacked_traj)
+    base = make_plant(task.params, task.plant, 0.0, measurement=task.measurement)
+    plants = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), base)
+    plants = _with_dm(plants, np.asarray(task.dms, dtype=float)[np.asarray(di)])
+    return run_stacked(plants, ctrl, gains, traj_b, lanes=task.lanes, start=task.start,
+                       solver=task.solver, progress=progress)
+
+
+CLUSTER_CHUNK = 1024  # members per Dask task
+
+
 def evaluate(controller: str, table: GainTable, *, trajectories=("T1", "T2", "T3", "T4"),
              dms=(0.0, 0.816), params: Params | None = None, plant: str = "elastic",
              measurement: str = "link", sign: str = "tanh", start: str = "equilibrium",
-             solver: SolverConfig = SolverConfig(), lanes: int = 64, progress=None) -> pd.DataFrame:
+             solver: SolverConfig = SolverConfig(), lanes: int = 64, progress=None,
+             scheduler=None, workers: int | None = None, chunk: int = CLUSTER_CHUNK) -> pd.DataFrame:
     """Every valid gain row x trajectory x payload in chunked, sharded, vmapped calls.
 
     Returns a DataFrame with one row per (gain row, trajectory, dm), in that order:
@@ -134,29 +175,43 @@ def evaluate(controller: str, table: GainTable, *, trajectories=("T1", "T2", "T3
     the criteria (float; ``inf`` when the run failed, NaN when skipped), ``stable``
     (bool) and ``failure`` (str; ``skipped`` for an invalid gain row). ``frame.attrs``
     holds ``seconds``, ``rollouts`` and ``marginal_rollouts_per_s``.
+
+    ``scheduler`` (a Dask scheduler's address, or a ``distributed.Client``) or
+    ``workers`` (a local cluster of that many processes) runs the members on a Dask
+    cluster, ``chunk`` members per task; the table is the same, value for value.
     """
+    on_cluster = check_cluster_options(scheduler, workers)
+    if not isinstance(chunk, int) or isinstance(chunk, bool) or chunk < 1:
+        raise ConfigError(f"chunk {chunk!r} must be a positive integer (members per cluster task)")
     params = paper_params() if params is None else params
     ctrl = make_controller(controller, params, sign)
     gtype = ctrl.gains_type
-    trajs = [paper_trajectory(t) for t in trajectories]
+    for t in trajectories:
+        paper_trajectory(t)
+    task = EvalTask(controller, params, tuple(trajectories), tuple(float(d) for d in dms), plant,
+                    measurement, sign, start, solver, int(lanes))
     rows_idx = np.flatnonzero(table.valid)
-    members = [(i, t, d) for i in rows_idx for t in range(len(trajs)) for d in range(len(dms))]
+    members = [(i, t, d) for i in rows_idx for t in range(len(trajectories)) for d in range(len(dms))]
     n = len(members)
     gi = np.array([m[0] for m in members], dtype=int)
     ti = np.array([m[1] for m in members], dtype=int)
     di = np.array([m[2] for m in members], dtype=int)
-
-    gains = gtype(**{k: jnp.asarray(table.values[k][gi]) for k in gtype.KEYS})
-    stacked_traj = jax.tree.map(lambda *xs: jnp.stack(xs), *trajs)
-    traj_b = jax.tree.map(lambda x: x[ti], stacked_traj)
-    base = make_plant(params, plant, 0.0, measurement=measurement)
-    plants = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), base)
-    plants = _with_dm(plants, np.asarray(dms, dtype=float)[di])
+    values = {k: table.values[k][gi] for k in gtype.KEYS}
 
     t0 = time.perf_counter()
     timer = _Timer(progress)
-    out = run_stacked(plants, ctrl, gains, traj_b, lanes=lanes, start=start, solver=solver,
-                      progress=timer) if n else None
+    out = None
+    if n and on_cluster:
+        blocks = [(lo, min(lo + chunk, n)) for lo in range(0, n, chunk)]
+        args = [(task, {k: v[lo:hi] for k, v in values.items()}, ti[lo:hi], di[lo:hi]) for lo, hi in blocks]
+        parts = [None] * len(blocks)
+        with cluster_client(scheduler, workers, say=_say) as client:
+            for b, res in map_chunks(client, eval_members, args, name="eval-chunk"):
+                parts[b] = res
+                timer.update(blocks[b][1] - blocks[b][0])
+        out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    elif n:
+        out = eval_members(task, values, ti, di, progress=timer)
     seconds = time.perf_counter() - t0
 
     result_rows = []
@@ -208,3 +263,8 @@ class _Timer:
         (t0, _), rest = self.marks[0], self.marks[1:]
         dt = rest[-1][0] - t0
         return sum(k for _, k in rest) / dt if dt > 0 else math.nan
+
+
+def _say(line: str):
+    """A one-line notice to the user, on stderr (above the progress bar, if any)."""
+    tqdm.write(f"eval: {line}", file=sys.stderr)

@@ -2,10 +2,15 @@
 
 Sample ``i`` of a sweep draws its perturbations from ``fold_in(PRNGKey(seed), i)``
 alone, and every rollout is computed elementwise, so the results do not depend on the
-chunk size, the number of devices or on where a run was interrupted. Each finished
-chunk is written atomically to ``DIR/chunks/``; a rerun of the same command skips the
-chunks already there; ``DIR/manifest.json`` records the command and configuration, and
-a rerun with a different one is refused.
+chunk size, the number of devices, the number of Dask workers or on where a run was
+interrupted. Each finished chunk is written atomically and durably to ``DIR/chunks/``
+and then recorded, with its sha256, in ``DIR/manifest.json``, which also holds the
+command and configuration (a rerun with a different one is refused). A rerun of the
+same command skips the chunks whose checksum matches and recomputes the others
+(missing, truncated, corrupt), saying so. ``DIR/sweep.lock`` is held for the run: a
+second sweep on the directory is refused. The chunks are computed here, or on a Dask
+cluster (``scheduler``/``workers``, :mod:`._dask`) whose workers return their columns
+to this process, which writes every file as an in-process run does.
 
 Default perturbations (uniform, relative half-widths; :data:`DEFAULT_CONFIG`): masses
 (m, m1, m2, ms1, ms2, J1, J2, m_a) +-10 %, payload in [0, 0.816] kg, joint stiffness
@@ -15,11 +20,14 @@ k_t +-20 %, friction (Gfs and Gfc by one factor, so Gfc <= Gfs holds; b by anoth
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import hashlib
+import io
 import json
 import math
-import os
 import pathlib
+import sys
 import time
 
 try:
@@ -36,6 +44,7 @@ from tqdm.auto import tqdm
 
 from .._errors import ConfigError
 from ..controllers import make_controller
+from ..io._files import directory_lock, make_dir, output_error, sha256_file, write_atomic
 from ..io._json import jsonable as _jsonable
 from ..io._plotting import check_format, new_figure, save_figure
 from ..model._params import PARAM_NAMES, Params, paper_params
@@ -43,6 +52,7 @@ from ..plants import SensedPlant
 from ..sim._batch import run_stacked
 from ..sim._closedloop import failure_reason
 from ..trajectories._trajectories import PAPER_TRAJECTORIES, paper_trajectory
+from ._dask import check_cluster_options, cluster_client, map_chunks
 from ._simulate import make_gains, make_plant
 
 DEFAULT_CONFIG = {
@@ -146,13 +156,31 @@ def _manifest(controller, gains, samples, seed, cfg, params) -> dict:
                 config=cfg, params=params.as_dict())
 
 
-def _check_manifest(path: pathlib.Path, manifest: dict):
+def chunk_name(c: int) -> str:
+    return f"part-{c:06d}.parquet"
+
+
+def _say(line: str):
+    """A one-line notice to the user, on stderr (above the progress bar, if any)."""
+    tqdm.write(f"sweep: {line}", file=sys.stderr)
+
+
+def _open_manifest(path: pathlib.Path, manifest: dict) -> dict:
+    """Write the manifest of a new sweep, or check that ``path`` holds this one; returns the
+    checksum records of the finished chunks (``{name: {sha256, bytes, rows}}``)."""
     if not path.exists():
-        path.write_text(json.dumps(manifest, indent=2, sort_keys=True))
-        return
-    old = json.loads(path.read_text())
+        _write_manifest(path, manifest, {})
+        return {}
+    try:
+        old = json.loads(path.read_text())
+        records = dict(old.pop("chunks", {}))
+    except (json.JSONDecodeError, UnicodeDecodeError, AttributeError, TypeError, ValueError) as err:
+        raise ConfigError(f"{path} is not a sweep manifest ({err}), so {path.parent} cannot be resumed; "
+                          "use another --out directory or delete it") from None
+    except OSError as err:
+        raise ConfigError(f"cannot read {path}: {err.strerror or err}") from None
     if old == json.loads(json.dumps(manifest)):
-        return
+        return records
     diffs = []
     for key in sorted(set(old) | set(manifest)):
         a, b = old.get(key), json.loads(json.dumps(manifest.get(key)))
@@ -166,89 +194,194 @@ def _check_manifest(path: pathlib.Path, manifest: dict):
                       f"resumed: {'; '.join(diffs)}. Use another --out directory or delete it.")
 
 
+def _write_manifest(path: pathlib.Path, manifest: dict, records: dict):
+    """The manifest with the chunk records, written atomically (after the chunks it lists)."""
+    data = dict(manifest, chunks={k: records[k] for k in sorted(records)})
+    write_atomic(path, json.dumps(data, indent=2, sort_keys=True).encode())
+
+
+def _chunks_to_compute(chunks: pathlib.Path, records: dict, n_chunks: int) -> list[int]:
+    """The chunks that are not finished: missing, without a record (the run stopped between
+    writing the chunk and the manifest, or an older version wrote it) or not matching the
+    checksum of their record (corrupt or truncated), which the user is told of."""
+    todo, corrupt, unrecorded = [], [], []
+    for c in range(n_chunks):
+        name = chunk_name(c)
+        f, rec = chunks / name, records.get(name)
+        if f.is_file():
+            if (isinstance(rec, dict) and f.stat().st_size == rec.get("bytes")
+                    and sha256_file(f) == rec.get("sha256")):
+                continue
+            (corrupt if rec is not None else unrecorded).append(name)
+        records.pop(name, None)
+        todo.append(c)
+    for tmp in chunks.glob("*.tmp"):  # a write cut short: never counted, removed
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+    if corrupt:
+        _say(f"{len(corrupt)} chunk(s) in {chunks} do not match their checksum in the manifest (corrupt "
+             f"or truncated): {', '.join(corrupt)}; recomputing them")
+    if unrecorded:
+        _say(f"{len(unrecorded)} chunk(s) in {chunks} have no checksum in the manifest (written by an older "
+             f"version, or the run stopped before recording them): {', '.join(unrecorded)}; recomputing them")
+    return todo
+
+
+@dataclasses.dataclass
+class SweepTask:
+    """Everything a worker needs to compute any chunk of one sweep (small and picklable)."""
+
+    controller: str
+    gains: dict
+    seed: int
+    cfg: dict
+    params: Params
+    sign: str
+
+    @property
+    def key(self) -> str:
+        text = json.dumps([self.controller, self.gains, self.cfg, self.params.as_dict(), self.sign],
+                          sort_keys=True, default=str)
+        return hashlib.sha256(text.encode()).hexdigest()
+
+
+_PREPARED: dict = {}  # SweepTask.key -> (controller, stacked trajectories, stacked gains)
+
+
+def _prepare(task: SweepTask):
+    """The controller and the stacked references and gains of a sweep, once per process."""
+    if task.key not in _PREPARED:
+        ctrl = make_controller(task.controller, task.params, task.sign)
+        trajs = [paper_trajectory(t) for t in task.cfg["trajectories"]]
+        per_traj_gains = [make_gains(ctrl, tr.start, omega=task.cfg["omega"], overrides=task.gains)
+                          for tr in trajs]
+        if len(_PREPARED) >= 4:
+            _PREPARED.clear()
+        _PREPARED[task.key] = (ctrl, jax.tree.map(lambda *xs: jnp.stack(xs), *trajs),
+                               jax.tree.map(lambda *xs: jnp.stack(xs), *per_traj_gains))
+    return _PREPARED[task.key]
+
+
+def sweep_chunk(task: SweepTask, lo: int, hi: int) -> dict:
+    """The result columns (NumPy arrays) of samples ``lo..hi-1`` x the trajectories: the
+    work of one chunk, the same in this process and on a Dask worker."""
+    ctrl, stacked_traj, stacked_gain = _prepare(task)
+    cfg, params, seed = task.cfg, task.params, task.seed
+    nt = len(cfg["trajectories"])
+    vals = sample_parameters(params, cfg, seed, lo, hi)
+    n = (hi - lo) * nt
+    rep = lambda a: jnp.asarray(np.repeat(np.asarray(a, dtype=float), nt))  # sample-major
+    tidx = np.tile(np.arange(nt), hi - lo)
+    p_b = Params(**{k: rep(vals[k]) if k in vals else jnp.full(n, float(getattr(params, k)))
+                    for k in PARAM_NAMES})
+    plant = make_plant(params, cfg["plant"], 0.0, measurement=cfg["measurement"])
+    plants = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), plant)
+    plants = eqx.tree_at(lambda p: (p.params, p.dm), plants, (p_b, rep(vals["dm"])))
+    if cfg["quantization"] > 0 or cfg["noise"] > 0:
+        keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(seed + 1), i))(
+            jnp.asarray(np.repeat(np.arange(lo, hi), nt) * nt + tidx))
+        plants = jax.vmap(lambda pl, k: SensedPlant(pl, cfg["quantization"], cfg["noise"],
+                                                    cfg["noise_rate"], k))(plants, keys)
+    traj_b = jax.tree.map(lambda x: x[tidx], stacked_traj)
+    gain_b = jax.tree.map(lambda x: x[tidx], stacked_gain)
+    res = run_stacked(plants, ctrl, gain_b, traj_b)
+    frame = {"sample": np.repeat(np.arange(lo, hi), nt),
+             "trajectory": np.array(cfg["trajectories"])[tidx]}
+    for k in SAMPLED:
+        frame[k] = np.repeat(vals[k], nt)
+    ok = res["failure"] == 0
+    for j, name in enumerate(("iae_x", "iae_y")):
+        frame[name] = np.where(ok, res["iae"][:, j], np.inf)
+    for j, name in enumerate(("isv_1", "isv_2")):
+        frame[name] = np.where(ok, res["isv"][:, j], np.inf)
+    frame["stable"] = ok
+    frame["failure"] = [failure_reason(f) for f in res["failure"]]
+    frame["t_end"] = res["t_end"]
+    return frame
+
+
+def _parquet_bytes(frame) -> bytes:
+    buf = io.BytesIO()
+    pd.DataFrame(frame).to_parquet(buf, index=False)
+    return buf.getvalue()
+
+
 def run_sweep(controller: str, out_dir, *, samples: int, seed: int = 0, gains: dict | None = None,
               config: dict | None = None, params: Params | None = None, progress: bool = True,
-              sign: str = "tanh", fig_format: str = "png") -> pd.DataFrame:
+              sign: str = "tanh", fig_format: str = "png", scheduler=None,
+              workers: int | None = None) -> pd.DataFrame:
     """Run (or resume) a sweep into ``out_dir``.
 
     Returns the results (the DataFrame of ``results.parquet``: one row per sample and
     trajectory, the sampled parameters, the criteria, ``stable`` and ``failure``), with
     the summary of ``summary.json`` in ``frame.attrs``. The figures are written as
     ``fig_format`` (png, pdf or svg).
+
+    ``scheduler`` (a Dask scheduler's address, or a ``distributed.Client``) or
+    ``workers`` (start a local cluster of that many worker processes) computes the
+    chunks on a Dask cluster; the files written are the same, byte for byte. The
+    directory is locked for the run (a second sweep on it is refused); each chunk is
+    written atomically and recorded in ``manifest.json`` with its sha256, checked when a
+    run resumes (a corrupt or truncated chunk is recomputed). An unwritable directory
+    or a full disk raises :class:`OutputError`; the finished chunks stay.
     """
     check_format(fig_format)
     if not isinstance(samples, int) or samples < 1:
         raise ConfigError(f"--samples {samples!r} must be a positive integer")
+    on_cluster = check_cluster_options(scheduler, workers)
     params = paper_params() if params is None else params
     cfg = load_config(None, config or {})
-    out = pathlib.Path(out_dir)
-    (out / "chunks").mkdir(parents=True, exist_ok=True)
-    _check_manifest(out / "manifest.json", _manifest(controller, gains or {}, samples, seed, cfg, params))
+    out = make_dir(out_dir)
+    with directory_lock(out, "sweep"):
+        chunks = make_dir(out / "chunks")
+        mpath = out / "manifest.json"
+        manifest = _manifest(controller, gains or {}, samples, seed, cfg, params)
+        records = _open_manifest(mpath, manifest)
+        task = SweepTask(controller, dict(gains or {}), int(seed), cfg, params, sign)
+        _prepare(task)  # the controller and the gains are checked before anything runs
+        nt, chunk = len(cfg["trajectories"]), cfg["chunk"]
+        bounds = [(lo, min(lo + chunk, samples)) for lo in range(0, samples, chunk)]
+        todo = _chunks_to_compute(chunks, records, len(bounds))
+        bar = tqdm(total=samples * nt, desc=f"sweep {controller}", unit="rollout", disable=not progress)
+        pending = set(todo)
+        bar.update(nt * sum(hi - lo for c, (lo, hi) in enumerate(bounds) if c not in pending))
+        t_start = time.perf_counter()
+        marks = []
 
-    ctrl = make_controller(controller, params, sign)
-    trajs = [paper_trajectory(t) for t in cfg["trajectories"]]
-    per_traj_gains = [make_gains(ctrl, tr.start, omega=cfg["omega"], overrides=gains) for tr in trajs]
-    nt = len(trajs)
-    chunk = cfg["chunk"]
-    n_chunks = -(-samples // chunk)
-    bar = tqdm(total=samples * nt, desc=f"sweep {controller}", unit="rollout", disable=not progress)
-    stacked_traj = jax.tree.map(lambda *xs: jnp.stack(xs), *trajs)
-    stacked_gain = jax.tree.map(lambda *xs: jnp.stack(xs), *per_traj_gains)
-    t_start = time.perf_counter()
-    marks = []
-    for c in range(n_chunks):
-        lo, hi = c * chunk, min((c + 1) * chunk, samples)
-        fname = out / "chunks" / f"part-{c:06d}.parquet"
-        if fname.exists():
-            bar.update((hi - lo) * nt)
-            continue
-        vals = sample_parameters(params, cfg, seed, lo, hi)
-        n = (hi - lo) * nt
-        rep = lambda a: jnp.asarray(np.repeat(np.asarray(a, dtype=float), nt))  # sample-major
-        tidx = np.tile(np.arange(nt), hi - lo)
-        p_b = Params(**{k: rep(vals[k]) if k in vals else jnp.full(n, float(getattr(params, k)))
-                        for k in PARAM_NAMES})
-        plant = make_plant(params, cfg["plant"], 0.0, measurement=cfg["measurement"])
-        plants = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), plant)
-        plants = eqx.tree_at(lambda p: (p.params, p.dm), plants, (p_b, rep(vals["dm"])))
-        if cfg["quantization"] > 0 or cfg["noise"] > 0:
-            keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(seed + 1), i))(
-                jnp.asarray(np.repeat(np.arange(lo, hi), nt) * nt + tidx))
-            plants = jax.vmap(lambda pl, k: SensedPlant(pl, cfg["quantization"], cfg["noise"],
-                                                        cfg["noise_rate"], k))(plants, keys)
-        traj_b = jax.tree.map(lambda x: x[tidx], stacked_traj)
-        gain_b = jax.tree.map(lambda x: x[tidx], stacked_gain)
-        res = run_stacked(plants, ctrl, gain_b, traj_b)
-        frame = {"sample": np.repeat(np.arange(lo, hi), nt),
-                 "trajectory": np.array(cfg["trajectories"])[tidx]}
-        for k in SAMPLED:
-            frame[k] = np.repeat(vals[k], nt)
-        ok = res["failure"] == 0
-        for j, name in enumerate(("iae_x", "iae_y")):
-            frame[name] = np.where(ok, res["iae"][:, j], np.inf)
-        for j, name in enumerate(("isv_1", "isv_2")):
-            frame[name] = np.where(ok, res["isv"][:, j], np.inf)
-        frame["stable"] = ok
-        frame["failure"] = [failure_reason(f) for f in res["failure"]]
-        frame["t_end"] = res["t_end"]
-        tmp = fname.with_suffix(".tmp")
-        pd.DataFrame(frame).to_parquet(tmp, index=False)
-        os.replace(tmp, fname)
-        bar.update(n)
-        marks.append((time.perf_counter(), n))
-    bar.close()
-    elapsed = time.perf_counter() - t_start
-    frames = [pd.read_parquet(out / "chunks" / f"part-{c:06d}.parquet") for c in range(n_chunks)]
-    results = pd.concat(frames, ignore_index=True)
-    tmp = out / "results.parquet.tmp"
-    results.to_parquet(tmp, index=False)
-    os.replace(tmp, out / "results.parquet")
-    summary = summarize(results, cfg)
-    rate = (sum(k for _, k in marks[1:]) / (marks[-1][0] - marks[0][0])) if len(marks) > 1 else math.nan
-    summary.update(controller=controller, samples=samples, seed=seed, rollouts=int(len(results)),
-                   seconds_this_run=round(elapsed, 2), marginal_rollouts_per_s=rate)
-    (out / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2))
-    figures(results, out, fig_format)
+        def finish(c, frame):
+            # The chunk is durable before the manifest records it.
+            data = _parquet_bytes(frame)
+            name = chunk_name(c)
+            digest = write_atomic(chunks / name, data)
+            records[name] = dict(sha256=digest, bytes=len(data), rows=int(len(frame["sample"])))
+            _write_manifest(mpath, manifest, records)
+            bar.update(len(frame["sample"]))
+            marks.append((time.perf_counter(), len(frame["sample"])))
+
+        try:
+            if on_cluster and todo:
+                with cluster_client(scheduler, workers, say=_say) as client:
+                    for i, frame in map_chunks(client, sweep_chunk, [(task, *bounds[c]) for c in todo],
+                                               name="sweep-chunk"):
+                        finish(todo[i], frame)
+            else:
+                for c in todo:
+                    finish(c, sweep_chunk(task, *bounds[c]))
+        finally:
+            bar.close()
+        elapsed = time.perf_counter() - t_start
+        frames = [pd.read_parquet(chunks / chunk_name(c)) for c in range(len(bounds))]
+        results = pd.concat(frames, ignore_index=True)
+        write_atomic(out / "results.parquet", _parquet_bytes(results))
+        summary = summarize(results, cfg)
+        rate = (sum(k for _, k in marks[1:]) / (marks[-1][0] - marks[0][0])) if len(marks) > 1 else math.nan
+        summary.update(controller=controller, samples=samples, seed=seed, rollouts=int(len(results)),
+                       seconds_this_run=round(elapsed, 2), marginal_rollouts_per_s=rate)
+        write_atomic(out / "summary.json", json.dumps(_jsonable(summary), indent=2).encode())
+        try:
+            figures(results, out, fig_format)
+        except OSError as err:
+            raise output_error(err.filename or out, err) from None
     results.attrs.update(summary)
     return results
 
