@@ -9,7 +9,9 @@ import jax
 if "JAX_ENABLE_X64" not in os.environ:
     jax.config.update("jax_enable_x64", True)
 
-from ._errors import BiglideError, ConfigError, GainError, ParameterError, WorkspaceError
+from ._errors import (
+    BiglideError, ClusterError, ConfigError, GainError, OutputError, ParameterError, WorkspaceError,
+)
 from .model._params import PARAM_INFO, PARAM_NAMES, Params, load_params, paper_params, params_from_mapping, validate
 from .model._kinematics import (
     check_pose, dgm, igm, jacobian, jacobian_inv, joint_force, joint_velocity,

@@ -46,6 +46,13 @@ def add_parser(sub, parents):
     return sp
 
 
+def _finished_chunks(out) -> int:
+    try:
+        return len(list(pathlib.Path(out, "chunks").glob("part-*.parquet")))
+    except OSError:
+        return 0
+
+
 def cmd_sweep(args) -> int:
     p = load_params_arg(args)
     cfg = load_config(args.config, {"chunk": args.chunk} if args.chunk else None)
@@ -56,12 +63,12 @@ def cmd_sweep(args) -> int:
                             progress=not args.no_progress, sign=args.sign, fig_format=fmt,
                             scheduler=args.scheduler, workers=args.workers).attrs
     except KeyboardInterrupt:
-        done = len(list(pathlib.Path(args.out, "chunks").glob("part-*.parquet")))
+        done = _finished_chunks(args.out)
         print(f"biglide sweep: interrupted; {done} finished chunk(s) kept in {args.out}/chunks; "
               "rerun the same command to resume", file=sys.stderr)
         return 130
     except OutputError as err:
-        done = len(list(pathlib.Path(args.out, "chunks").glob("part-*.parquet")))
+        done = _finished_chunks(args.out)
         print(f"biglide sweep: error: {err}; {done} finished chunk(s) kept in {args.out}/chunks: make room "
               "or fix the permissions, then rerun the same command to resume", file=sys.stderr)
         return 2

@@ -123,9 +123,11 @@ def map_chunks(client, fn, arg_list, *, name: str):
     futures = [client.submit(_on_worker, fn, tuple(args), key=f"{name}-{run}-{i:06d}", pure=False,
                              retries=RETRIES) for i, args in enumerate(arg_list)]
     index = {f.key: i for i, f in enumerate(futures)}
+    pending = set(index)
     x64 = bool(jax.config.jax_enable_x64)
     try:
         for fut in distributed.as_completed(futures):
+            pending.discard(fut.key)
             try:
                 result, worker_x64, where = fut.result()
             except distributed.KilledWorker as err:
@@ -139,4 +141,5 @@ def map_chunks(client, fn, arg_list, *, name: str):
             fut.release()
             yield index[fut.key], result
     finally:
-        client.cancel([f for f in futures if not f.done()])
+        if pending:  # stopped early (an error, Ctrl-C): the cluster drops the rest
+            client.cancel([f for f in futures if f.key in pending])
