@@ -34,16 +34,18 @@ from biglide_jax.cli import main
 from biglide_jax.cli._eval import write_table
 from biglide_jax.io._files import directory_lock, output_error, sha256_file, write_atomic
 from biglide_jax.studies import _sweep
+from biglide_jax.studies._dask import cluster_client
 from biglide_jax.studies._eval import evaluate, parse_gain_table
 from biglide_jax.studies._sweep import run_sweep
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-CONTROLLER = "ctc"
+CONTROLLER = "pid-joint"
 CONFIG = dict(plant="rigid", trajectories=["T2"], chunk=4)
 SAMPLES, SEED = 24, 3
 CONFIG_TOML = 'plant = "rigid"\ntrajectories = ["T2"]\n'
-EVAL_TABLE = pd.DataFrame({"kp": ["300", "150", "9", "220", "410"], "kd": ["30", "22", "3", "25", "35"],
-                           "ki": ["900", "500", "10", "700", "1200"]})
+# pid-joint gain rows around its default at omega = 10 rad/s (gp 235, gd 23.5, gi 784 on both axes)
+EVAL_TABLE = pd.DataFrame({"gp": ["235", "150", "9", "400", "300"], "gd": ["23.5", "15", "3", "40", "30"],
+                           "gi": ["784", "500", "10", "1500", "900"]})
 
 
 def _env(**extra) -> dict:
@@ -77,11 +79,17 @@ def reference(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def client():
-    """A local cluster of two worker processes of one thread each."""
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                  dashboard_address=":0") as cluster, distributed.Client(cluster) as c:
-        yield c
+def cluster():
+    """The local cluster of ``--workers 2`` (two worker processes of one thread each),
+    started by the library's own function, and the line it prints."""
+    lines = []
+    with cluster_client(workers=2, say=lines.append) as client:
+        yield client, lines
+
+
+@pytest.fixture
+def client(cluster):
+    return cluster[0]
 
 
 def _results(out) -> bytes:
@@ -113,6 +121,13 @@ def test_cluster_eval_is_byte_identical(client, tmp_path):
     assert there.attrs["rollouts"] == 20
 
 
+def test_local_cluster_says_where_its_dashboard_is(cluster):
+    client, lines = cluster
+    assert len(lines) == 1 and re.fullmatch(r"dask: 2 worker\(s\), 2 thread\(s\) at tcp://\S+; "
+                                            r"dashboard http://\S+/status", lines[0]), lines
+    assert client.dashboard_link in lines[0]
+
+
 def test_worker_killed_mid_sweep_still_identical(client, reference, tmp_path):
     """One worker SIGKILLs itself while it runs a chunk; its nanny starts a new one, the
     scheduler gives the chunk to a live worker, and the files are the same."""
@@ -140,8 +155,10 @@ def test_worker_killed_mid_sweep_still_identical(client, reference, tmp_path):
     assert _results(tmp_path) == reference["results"]
 
 
+@pytest.mark.slow
 def test_local_cluster_from_the_command_line(reference, cfg_file, tmp_path, capsys):
-    """``--workers 2`` starts (and stops) a local cluster; the output says where its dashboard is."""
+    """``--workers 2`` starts (and stops) a local cluster of its own (slow: two more
+    processes to start and compile in)."""
     assert main(_sweep_argv(tmp_path, cfg_file, "--workers", "2")) == 0
     assert _results(tmp_path) == reference["results"]
     err = capsys.readouterr().err
@@ -150,6 +167,28 @@ def test_local_cluster_from_the_command_line(reference, cfg_file, tmp_path, caps
 
 # --- faults ----------------------------------------------------------------------------
 
+# `biglide` (its main) with a thread that, once the run has recorded its first chunk (all
+# its imports done), writes the Dask modules loaded to the file argv[1].
+WATCHED_MAIN = """
+import json, pathlib, sys, threading, time
+from biglide_jax.cli import main
+record, argv = pathlib.Path(sys.argv[1]), sys.argv[2:]
+manifest = pathlib.Path(argv[argv.index("--out") + 1]) / "manifest.json"
+def watch():
+    while True:
+        try:
+            if json.loads(manifest.read_text())["chunks"]:
+                break
+        except (OSError, ValueError, KeyError):
+            pass
+        time.sleep(0.01)
+    loaded = sorted(m for m in sys.modules if m.split(".")[0] in ("dask", "distributed"))
+    record.write_text(json.dumps(loaded))
+threading.Thread(target=watch, daemon=True).start()
+sys.exit(main(argv))
+"""
+
+
 @pytest.fixture(scope="module")
 def killed_driver(tmp_path_factory, cfg_file):
     """The sweep of ``reference`` in chunks of 2 samples, run by the command in a child
@@ -157,7 +196,8 @@ def killed_driver(tmp_path_factory, cfg_file):
     its directory is tried here."""
     out = tmp_path_factory.mktemp("killed")
     argv = _sweep_argv(out, cfg_file, chunk=2)
-    proc = subprocess.Popen([sys.executable, "-m", "biglide_jax.cli", *argv], env=_env(), cwd=ROOT,
+    modules = out.parent / f"{out.name}-modules.json"
+    proc = subprocess.Popen([sys.executable, "-c", WATCHED_MAIN, str(modules), *argv], env=_env(), cwd=ROOT,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         recorded = []
@@ -176,6 +216,7 @@ def killed_driver(tmp_path_factory, cfg_file):
         if proc.poll() is None:
             proc.kill()
     return dict(out=out, argv=argv, running=running, second=(second, err.getvalue()),
+                modules=json.loads(modules.read_text()) if modules.exists() else None,
                 recorded=sorted(json.loads((out / "manifest.json").read_text())["chunks"]))
 
 
@@ -282,14 +323,9 @@ def test_cluster_options_are_exclusive_and_checked(cfg_file, tmp_path, capsys):
     assert "--scheduler ADDRESS" in text and "--workers N" in text and "dask worker ADDRESS" in text
 
 
-def test_in_process_run_imports_no_dask(cfg_file, tmp_path):
-    code = ("import sys; from biglide_jax.cli import main\n"
-            f"assert main({_sweep_argv(tmp_path, cfg_file, samples=2)!r}) == 0\n"
-            "print(sorted(m for m in sys.modules if m.split('.')[0] in ('dask', 'distributed')))\n")
-    out = subprocess.run([sys.executable, "-c", code], env=_env(), cwd=ROOT, capture_output=True,
-                         text=True, timeout=300)
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.strip().splitlines()[-1] == "[]"
+def test_in_process_run_imports_no_dask(killed_driver):
+    """The command without --scheduler/--workers (the killed driver, seen in mid-run)."""
+    assert killed_driver["modules"] == []
 
 
 # --- the README's recipe ---------------------------------------------------------------
@@ -307,6 +343,7 @@ def readme_recipe() -> list[str]:
     return [ln for ln in block.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
 
 
+@pytest.mark.slow
 def test_readme_cluster_recipe(tmp_path):
     """`dask scheduler`, two `dask worker` and `biglide sweep --scheduler` run as a user types
     them (on free ports), against the same sweep in this process."""
