@@ -75,7 +75,8 @@ def cluster_client(scheduler=None, workers=None, *, say=None):
             try:
                 client = stack.enter_context(distributed.Client(scheduler))
             except (OSError, ValueError) as err:
-                raise ClusterError(f"cannot connect to the Dask scheduler at {scheduler}: {err}") from None
+                raise ClusterError(f"cannot connect to the Dask scheduler at {scheduler}: {err} (is `dask "
+                                   "scheduler` running there, its port open?)") from None
             if not client.scheduler_info().get("workers"):
                 if say is not None:
                     say(f"dask: no worker at {scheduler} yet; waiting for one to join "

@@ -204,7 +204,7 @@ def _chunks_to_compute(chunks: pathlib.Path, records: dict, n_chunks: int) -> li
     """The chunks that are not finished: missing, without a record (the run stopped between
     writing the chunk and the manifest, or an older version wrote it) or not matching the
     checksum of their record (corrupt or truncated), which the user is told of."""
-    todo, corrupt, unrecorded = [], [], []
+    todo, corrupt, unrecorded, lost = [], [], [], []
     for c in range(n_chunks):
         name = chunk_name(c)
         f, rec = chunks / name, records.get(name)
@@ -213,6 +213,8 @@ def _chunks_to_compute(chunks: pathlib.Path, records: dict, n_chunks: int) -> li
                     and sha256_file(f) == rec.get("sha256")):
                 continue
             (corrupt if rec is not None else unrecorded).append(name)
+        elif rec is not None:
+            lost.append(name)
         records.pop(name, None)
         todo.append(c)
     for tmp in chunks.glob("*.tmp"):  # a write cut short: never counted, removed
@@ -221,6 +223,9 @@ def _chunks_to_compute(chunks: pathlib.Path, records: dict, n_chunks: int) -> li
     if corrupt:
         _say(f"{len(corrupt)} chunk(s) in {chunks} do not match their checksum in the manifest (corrupt "
              f"or truncated): {', '.join(corrupt)}; recomputing them")
+    if lost:
+        _say(f"{len(lost)} chunk(s) recorded in the manifest are missing from {chunks}: "
+             f"{', '.join(lost)}; recomputing them")
     if unrecorded:
         _say(f"{len(unrecorded)} chunk(s) in {chunks} have no checksum in the manifest (written by an older "
              f"version, or the run stopped before recording them): {', '.join(unrecorded)}; recomputing them")
