@@ -16,6 +16,7 @@ import contextlib
 import errno
 import io
 import json
+import operator
 import os
 import pathlib
 import re
@@ -34,7 +35,7 @@ from biglide_jax.cli import main
 from biglide_jax.cli._eval import write_table
 from biglide_jax.io._files import directory_lock, output_error, sha256_file, write_atomic
 from biglide_jax.studies import _sweep
-from biglide_jax.studies._dask import cluster_client
+from biglide_jax.studies._dask import cluster_client, map_chunks
 from biglide_jax.studies._eval import evaluate, parse_gain_table
 from biglide_jax.studies._sweep import run_sweep
 
@@ -126,6 +127,18 @@ def test_local_cluster_says_where_its_dashboard_is(cluster):
     assert len(lines) == 1 and re.fullmatch(r"dask: 2 worker\(s\), 2 thread\(s\) at tcp://\S+; "
                                             r"dashboard http://\S+/status", lines[0]), lines
     assert client.dashboard_link in lines[0]
+
+
+def test_worker_in_float32_is_refused(client):
+    """A worker whose JAX computes in float32 would give other numbers: the run stops."""
+    client.run(lambda: __import__("jax").config.update("jax_enable_x64", False))
+    try:
+        with pytest.raises(bj.ClusterError, match="computes in float32 and this process in float64"):
+            list(map_chunks(client, operator.add, [(1, 2)], name="probe"))
+    finally:
+        client.run(lambda: __import__("jax").config.update("jax_enable_x64", True))
+    assert list(map_chunks(client, operator.add, [(1, 2), (3, 4)], name="probe")) in ([(0, 3), (1, 7)],
+                                                                                     [(1, 7), (0, 3)])
 
 
 def test_worker_killed_mid_sweep_still_identical(client, reference, tmp_path):

@@ -277,7 +277,9 @@ def sweep_chunk(task: SweepTask, lo: int, hi: int) -> dict:
     n = (hi - lo) * nt
     rep = lambda a: jnp.asarray(np.repeat(np.asarray(a, dtype=float), nt))  # sample-major
     tidx = np.tile(np.arange(nt), hi - lo)
-    p_b = Params(**{k: rep(vals[k]) if k in vals else jnp.full(n, float(getattr(params, k)))
+    # dtype given: a strongly typed leaf like those of `evaluate`, so that both run one
+    # compiled program (a weakly typed one compiles another; the numbers are the same)
+    p_b = Params(**{k: rep(vals[k]) if k in vals else jnp.full(n, float(getattr(params, k)), dtype=float)
                     for k in PARAM_NAMES})
     plant = make_plant(params, cfg["plant"], 0.0, measurement=cfg["measurement"])
     plants = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), plant)
