@@ -142,30 +142,43 @@ def test_worker_in_float32_is_refused(client):
 
 
 def test_worker_killed_mid_sweep_still_identical(client, reference, tmp_path):
-    """One worker SIGKILLs itself while it runs a chunk; its nanny starts a new one, the
-    scheduler gives the chunk to a live worker, and the files are the same."""
+    """One worker SIGKILLs itself while it runs a chunk (after writing down which); its
+    nanny starts a new one, the scheduler gives the chunk to a live worker, and the files
+    are the same."""
     client.wait_for_workers(2)
     victim = sorted(client.scheduler_info()["workers"])[0]
+    marker = tmp_path / "killed-during"
 
-    def arm(dask_worker):  # defined here so that it is pickled by value, not by module name
+    def arm(dask_worker, marker=str(marker)):  # defined here: pickled by value, not by module name
         import os as _os
         import signal as _signal
         import threading
         import time as _time
 
+        def running():
+            return [k for k, ts in list(dask_worker.state.tasks.items()) if ts.state == "executing"]
+
         def watch():
-            while not any(ts.state == "executing" for ts in list(dask_worker.state.tasks.values())):
-                _time.sleep(0.01)
-            _time.sleep(0.2)
-            _os.kill(_os.getpid(), _signal.SIGKILL)
+            while True:
+                if running():
+                    _time.sleep(0.05)
+                    keys = running()
+                    if keys:  # still in the middle of that chunk
+                        with open(marker, "w") as f:
+                            f.write(str(keys[0]))
+                            f.flush()
+                            _os.fsync(f.fileno())
+                        _os.kill(_os.getpid(), _signal.SIGKILL)
+                _time.sleep(0.005)
 
         threading.Thread(target=watch, daemon=True).start()
 
     client.run(arm, workers=[victim])
-    run_sweep(CONTROLLER, tmp_path, samples=SAMPLES, seed=SEED, config=CONFIG, progress=False,
-              scheduler=client)
-    assert victim not in client.scheduler_info()["workers"], "the worker was not killed"
-    assert _results(tmp_path) == reference["results"]
+    out = tmp_path / "sweep"
+    run_sweep(CONTROLLER, out, samples=SAMPLES, seed=SEED, config=CONFIG, progress=False, scheduler=client)
+    assert marker.read_text().startswith("sweep-chunk-"), "the worker was not killed during a chunk"
+    assert victim not in client.scheduler_info()["workers"]
+    assert _results(out) == reference["results"]
 
 
 @pytest.mark.slow
