@@ -161,7 +161,7 @@ def test_worker_killed_mid_sweep_still_identical(client, reference, tmp_path):
         def watch():
             while True:
                 if running():
-                    _time.sleep(0.05)
+                    _time.sleep(0.02)
                     keys = running()
                     if keys:  # still in the middle of that chunk
                         with open(marker, "w") as f:

@@ -77,7 +77,7 @@ def cluster_client(scheduler=None, workers=None, *, say=None):
             except (OSError, ValueError) as err:
                 raise ClusterError(f"cannot connect to the Dask scheduler at {scheduler}: {err} (is `dask "
                                    "scheduler` running there, its port open?)") from None
-            if not client.scheduler_info().get("workers"):
+            if not _scheduler_info(client).get("workers"):
                 if say is not None:
                     say(f"dask: no worker at {scheduler} yet; waiting for one to join "
                         f"(dask worker {scheduler} --nworkers 1 --nthreads 1)")
@@ -92,10 +92,18 @@ def _dask_config():
     return dask
 
 
+def _scheduler_info(client) -> dict:
+    """The scheduler's information on every worker (some versions list 5 unless asked)."""
+    try:
+        return client.scheduler_info(n_workers=-1)
+    except TypeError:  # distributed before n_workers existed: all of them
+        return client.scheduler_info()
+
+
 def _announce(client, say):
     if say is None:
         return
-    info = client.scheduler_info()
+    info = _scheduler_info(client)
     ws = info.get("workers", {})
     threads = sum(int(w.get("nthreads", 0)) for w in ws.values())
     try:
