@@ -217,8 +217,9 @@ def _chunks_to_compute(chunks: pathlib.Path, records: dict, n_chunks: int) -> li
             lost.append(name)
         records.pop(name, None)
         todo.append(c)
-    for tmp in chunks.glob("*.tmp"):  # a write cut short: never counted, removed
-        with contextlib.suppress(OSError):
+    ours = [chunks.parent / f"{n}.tmp" for n in ("manifest.json", "results.parquet", "summary.json")]
+    for tmp in [*chunks.glob("part-*.parquet.tmp"), *ours]:  # writes cut short: never counted
+        with contextlib.suppress(OSError):  # (most do not exist)
             tmp.unlink()
     if corrupt:
         _say(f"{len(corrupt)} chunk(s) in {chunks} do not match their checksum in the manifest (corrupt "
