@@ -267,10 +267,17 @@ def test_driver_killed_then_truncated_chunk_is_recomputed(killed_driver, referen
         assert sha256_file(out / "chunks" / name) == rec["sha256"], name
     victim = out / "chunks" / recorded[1]
     victim.write_bytes(victim.read_bytes()[: victim.stat().st_size // 2])
+    # What a kill at the two other moments would leave: a chunk written but not yet
+    # recorded (its record removed here), and a temporary file cut short.
+    manifest = json.loads((out / "manifest.json").read_text())
+    del manifest["chunks"][recorded[2]]
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    (out / "chunks" / "part-000009.parquet.tmp").write_bytes(b"PAR1 cut")
     assert main(argv) == 0
     err = capsys.readouterr().err
     assert f"do not match their checksum in the manifest (corrupt or truncated): {victim.name}; " \
            "recomputing them" in err, err
+    assert "have no checksum in the manifest" in err and recorded[2] in err, err
     assert _results(out) == reference["results"]
     assert len(json.loads((out / "manifest.json").read_text())["chunks"]) == n_total
     assert not list((out / "chunks").glob("*.tmp"))
