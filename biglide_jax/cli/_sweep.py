@@ -9,8 +9,7 @@ from .._errors import OutputError
 from ..studies._sweep import DEFAULT_CONFIG, load_config, run_sweep
 from ._args import (
     ExamplesFormatter, add_cluster_options, add_controller_option, add_format_option, add_gains_json_option,
-    add_json_option, add_progress_option,
-    add_sign_option, gains_arg, json_line, load_params_arg,
+    add_json_option, add_progress_option, add_sign_option, gains_arg, json_line, load_params_arg,
 )
 
 
