@@ -113,6 +113,22 @@ MUTANTS = (
            "pid_ov > 2 * other_ov",
            "pid_ov > other_ov",
            ("tests/test_capacity_claims.py",)),
+    Mutant("checksum-unread", "a resumed sweep trusts every recorded chunk file without its checksum",
+           "biglide_jax/studies/_sweep.py",
+           'if (isinstance(rec, dict) and f.stat().st_size == rec.get("bytes")\n'
+           '                    and sha256_file(f) == rec.get("sha256")):',
+           "if isinstance(rec, dict):",
+           ("tests/test_dask.py::test_driver_killed_then_truncated_chunk_is_recomputed",)),
+    Mutant("lock-shared", "the lock of a sweep's directory taken shared, so two sweeps both get it",
+           "biglide_jax/io/_files.py",
+           "fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)",
+           "fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)",
+           ("tests/test_dask.py::test_atomic_write_and_lock",)),
+    Mutant("x64-unchecked", "the driver accepts results from a worker computing in float32",
+           "biglide_jax/studies/_dask.py",
+           "if worker_x64 != x64:",
+           "if False:",
+           ("tests/test_dask.py::test_worker_in_float32_is_refused",)),
 )
 
 

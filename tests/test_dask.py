@@ -130,8 +130,10 @@ def test_local_cluster_says_where_its_dashboard_is(cluster):
 
 
 def test_worker_in_float32_is_refused(client):
-    """A worker whose JAX computes in float32 would give other numbers: the run stops."""
-    client.run(lambda: __import__("jax").config.update("jax_enable_x64", False))
+    """A worker whose JAX computes in float32 would give other numbers: the run stops.
+    (The package imported first: importing it turns float64 on, as on a worker started
+    without JAX_ENABLE_X64; with JAX_ENABLE_X64=0 the package leaves it off.)"""
+    client.run(lambda: (__import__("biglide_jax"), __import__("jax").config.update("jax_enable_x64", False)))
     try:
         with pytest.raises(bj.ClusterError, match="computes in float32 and this process in float64"):
             list(map_chunks(client, operator.add, [(1, 2)], name="probe"))
