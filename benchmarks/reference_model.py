@@ -11,9 +11,12 @@ What it covers:
 * the rigid plant (the nominal model with ``m + dm``, ideal measurement, no friction) and
   the elastic plant (actuator masses, spring-dampers, the linkage with ``m_i - m_a``),
   with Stribeck friction ``smooth`` (tanh), ``exact`` (Karnopp stick-slip) or ``none``
-  and ``link`` or ``motor`` measurement;
+  and ``link``, ``motor`` or ``both`` measurement (``both``: the link side as ``link``
+  plus the motor encoders ``qa``, ``dqa``);
 * the five controllers ``pid-joint``, ``pid-op``, ``ctc``, ``smc``, ``smc-bs`` with the
-  sign options ``exact``, ``tanh``, ``sat``;
+  sign options ``exact``, ``tanh``, ``sat``, and the two elastic-aware laws of issue 13,
+  ``composite`` (ctc plus a joint loop) and ``cascade`` (adaptive smc-bs, joint force,
+  motor loop), written again from their equations (the library's module docstrings);
 * the quintic reference (held at ``P1`` after ``move_time``) and a held pose;
 * the criteria integrands ``|P_d - P|`` (the true pose) and ``Gamma^2``;
 * the closed-loop field ``f(t, z)`` on the flat state
@@ -44,7 +47,7 @@ V_STICK = 1e-4  # m/s
 TAU_STICK = 1e-3  # s
 
 FRICTIONS = ("smooth", "exact", "none")
-MEASUREMENTS = ("link", "motor")
+MEASUREMENTS = ("link", "motor", "both")
 SIGNS = ("exact", "tanh", "sat")
 
 
@@ -165,12 +168,15 @@ def friction_force(pr, law, v, applied):
 
 @dataclasses.dataclass(frozen=True)
 class Measurement:
-    """What a controller sees: pose, pose velocity, joint positions, joint velocities."""
+    """What a controller sees: pose, pose velocity, joint positions, joint velocities, and
+    with ``both`` the motor encoders (``qa``, ``dqa``; None otherwise)."""
 
     P: np.ndarray
     dP: np.ndarray
     q: np.ndarray
     dq: np.ndarray
+    qa: np.ndarray | None = None
+    dqa: np.ndarray | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -252,6 +258,8 @@ class ElasticPlant:
         qa, P, dqa, dP = x[0:2], x[2:4], x[4:6], x[6:8]
         if self.measurement == "link":
             return Measurement(P, dP, igm(a, P), joint_velocity(a, P, dP))
+        if self.measurement == "both":
+            return Measurement(P, dP, igm(a, P), joint_velocity(a, P, dP), qa, dqa)
         P_hat = dgm(a, qa)
         return Measurement(P_hat, operational_velocity(a, P_hat, dqa), qa, dqa)
 
@@ -294,7 +302,9 @@ class QuantisedPlant:
 
     def measure(self, x):
         m = self.inner.measure(x)
-        return Measurement(quantise(m.P, self.quantum), m.dP, quantise(m.q, self.quantum), m.dq)
+        qa = None if m.qa is None else quantise(m.qa, self.quantum)
+        return Measurement(quantise(m.P, self.quantum), m.dP, quantise(m.q, self.quantum), m.dq,
+                           qa, m.dqa)
 
 
 # --------------------------------------------------------------------------------------
@@ -411,9 +421,76 @@ def _smc_bs(md, sign, g, meas, ref, c):
     return apply_model(md, nominal_masses(md), meas.P, meas.dP, psi), c
 
 
+def _commanded_joint_acceleration(a, P, dP, acc):
+    """d/dt (J dP) with dP' = acc: q_i'' = acc_x +- (r acc_y + r' dy), r = y / C,
+    r' = dr/dy = a^2 / C^3."""
+    C = strut_c(a, P[1])
+    r, dr = P[1] / C, a * a / C**3
+    v = r * acc[1] + dr * dP[1] * dP[1]
+    return _vec(acc[0] + v, acc[0] - v)
+
+
+def _linkage_masses(md, m):
+    """(m, m1 - m_a, m2 - m_a): the linkage alone, as the springs drive it."""
+    return m, md["m1"] - md["m_a"], md["m2"] - md["m_a"]
+
+
+def _composite(md, sign, g, meas, ref, c):
+    """ctc's Gamma_s plus, with motor encoders, kf (q + Gt_d / k_t - qa) + kv (dq - dqa),
+    Gt_d = M_L lam + N_L (the linkage's share of the rigid law)."""
+    Pd, dPd, ddPd = ref
+    e = Pd - meas.P
+    de = dPd - meas.dP
+    lam = ddPd + g["kd"] * de + g["kp"] * e + g["ki"] * c
+    Gs = apply_model(md, nominal_masses(md), meas.P, meas.dP, lam)
+    if meas.qa is None:
+        return Gs, e
+    Gt = apply_model(md, _linkage_masses(md, md["m"]), meas.P, meas.dP, lam)
+    q_ref = meas.q + Gt / md["k_t"]
+    return Gs + g["kf"] * (q_ref - meas.qa) + g["kv"] * (meas.dq - meas.dqa), e
+
+
+def _op_inertia(md, P):
+    """Lambda = J^T M of the nominal model (symmetric), as ((l11, l12), (l21, l22))."""
+    (m11, m12, m21, m22), _ = model_terms(md, P[1], 0.0 * P[1], *nominal_masses(md))
+    r = P[1] / strut_c(md["a"], P[1])
+    return (m11 + m21, m12 + m22), (r * (m11 - m21), r * (m12 - m22))
+
+
+def _cascade(md, sign, g, meas, ref, c):
+    """Adaptive smc-bs -> joint force -> motor loop (the library's ``_cascade`` docstring).
+
+    c = (d_x, d_y) (N): the estimated payload m_hat = d_y / g is added to the platform's
+    mass in the model (with g = 0, d_y is a plain force); d' = -Lambda (ka S)."""
+    Pd, dPd, ddPd = ref
+    e = meas.P - Pd
+    de = meas.dP - dPd
+    S = de + g["k"] * e
+    psi = ddPd - g["k"] * de - e - g["gamma"] * switching(S, g["eps"], sign) - g["beta"] * S
+    if md["g"] > 0:
+        m_hat, extra = c[1] / md["g"], _vec(c[0], 0.0 * c[1])
+    else:
+        m_hat, extra = 0.0 * c[1], _vec(c[0], c[1])
+    m0, m1, m2 = nominal_masses(md)
+    Gs = apply_model(md, (m0 + m_hat, m1, m2), meas.P, meas.dP, psi) + joint_force(md["a"], meas.P, extra)
+    (l11, l12), (l21, l22) = _op_inertia(md, meas.P)
+    w = g["ka"] * S
+    dc = -_vec(l11 * w[0] + l12 * w[1], l21 * w[0] + l22 * w[1])
+    if meas.qa is None:
+        return Gs, dc
+    Gt = (apply_model(md, _linkage_masses(md, m0 + m_hat), meas.P, meas.dP, psi)
+          + joint_force(md["a"], meas.P, extra))
+    ddq = _commanded_joint_acceleration(md["a"], meas.P, meas.dP, psi)
+    spring = md["k_t"] * (meas.qa - meas.q) + md["b_t"] * (meas.dqa - meas.dq)
+    wf, zf = g["wf"], g["zf"]
+    motor = ddq + wf * wf * (meas.q + Gt / md["k_t"] - meas.qa) + 2.0 * zf * wf * (meas.dq - meas.dqa)
+    return spring + md["b"] * meas.dqa + md["m_a"] * motor, dc
+
+
 # name: (law, size of the controller state)
 LAWS = {"pid-joint": (_pid_joint, 2), "pid-op": (_pid_op, 2), "ctc": (_ctc, 2),
-        "smc": (_smc, 0), "smc-bs": (_smc_bs, 0)}
+        "smc": (_smc, 0), "smc-bs": (_smc_bs, 0), "composite": (_composite, 2),
+        "cascade": (_cascade, 2)}
 
 
 @dataclasses.dataclass(frozen=True)

@@ -19,7 +19,7 @@ from .model._dynamics import (
     forward_dynamics, inverse_dynamics, joint_inertia, mass_matrix, nonlinear_forces,
     operational_inertia,
 )
-from .plants import AbstractPlant, ElasticPlant, Measurement, RigidPlant, SensedPlant
+from .plants import MEASUREMENTS, AbstractPlant, ElasticPlant, Measurement, RigidPlant, SensedPlant
 from .plants._modes import (
     Modes, calibrate, calibrate_damping, calibrate_stiffness, elastic_mode_frequencies,
     lower_mode_damping_ratio, mode_map, modes,
@@ -29,7 +29,8 @@ from .trajectories import (
     paper_trajectory,
 )
 from .controllers import (
-    CONTROLLERS, CTC, DEFAULT_OMEGA, SIGN_MODES, SMC, AbstractController, CTCGains, Gains,
+    CONTROLLERS, CTC, DEFAULT_OMEGA, ELASTIC_CONTROLLERS, PAPER_CONTROLLERS, SIGN_MODES, SMC,
+    AbstractController, Cascade, CascadeGains, Composite, CompositeGains, CTCGains, Gains,
     PIDGains, PIDJoint, PIDOp, SMCBackstepping, SMCBSGains, SMCGains, check_omega,
     controller_class, make_controller, payload_demand, switching,
 )

@@ -58,7 +58,7 @@ def test_capacity_equals_brute_force_scan(kind, name):
 # --------------------------------------------------------------------------------------
 # the claims evaluator on a constructed study
 # --------------------------------------------------------------------------------------
-CONTROLLERS = list(bj.CONTROLLERS)
+CONTROLLERS = list(bj.PAPER_CONTROLLERS)
 TRAJ_NAMES = list(bj.PAPER_TRAJECTORIES)
 
 

@@ -243,7 +243,7 @@ def _assert_grad_close(ad, ref, v, rtol, what, floor=1e-6):
                         f"AD  {s_ad}\nref {s_ref}")
 
 
-ALL_CONTROLLERS = list(bj.CONTROLLERS)
+ALL_CONTROLLERS = list(bj.PAPER_CONTROLLERS)  # the new laws: tests/test_elastic_control.py
 
 
 def _params_with_default(names_default, *extra):

@@ -14,7 +14,7 @@ import biglide_jax as bj
 
 P0 = np.array([-0.04, 0.025])  # start of T1
 OMEGA = 10.0
-NAMES = tuple(bj.CONTROLLERS)
+NAMES = tuple(bj.PAPER_CONTROLLERS)  # the new laws: tests/test_elastic_control.py
 DM = 0.816
 
 
@@ -30,6 +30,8 @@ def _gains(name, params, omega=OMEGA):
 
 def test_controller_names():
     assert set(NAMES) == {"pid-joint", "pid-op", "ctc", "smc", "smc-bs"}
+    assert set(bj.CONTROLLERS) == set(NAMES) | set(bj.ELASTIC_CONTROLLERS)
+    assert set(bj.ELASTIC_CONTROLLERS) == {"composite", "cascade"}
     for name, cls in bj.CONTROLLERS.items():
         assert cls.name == name
         assert bj.controller_class(name) is cls

@@ -43,7 +43,7 @@ def _plants():
 
 PLANTS = dict(_plants())
 SIGNED = {"smc", "smc-bs"}
-CASES = [(pn, cn, s) for pn, cn in itertools.product(PLANTS, bj.CONTROLLERS)
+CASES = [(pn, cn, s) for pn, cn in itertools.product(PLANTS, bj.PAPER_CONTROLLERS)
          for s in (("tanh", "sat", "exact") if cn in SIGNED else ("tanh",))]
 
 

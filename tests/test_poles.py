@@ -191,7 +191,7 @@ def _reference_jacobian(ref_plant, name, gains, P0):
     return z, fd_jacobian(fz, z, 1e-6 * np.maximum(np.abs(z), 1e-2))
 
 
-@pytest.mark.parametrize("name", list(bj.CONTROLLERS))
+@pytest.mark.parametrize("name", list(bj.PAPER_CONTROLLERS))
 def test_rigid_jacobian_equals_reference_model(name):
     """The paper's robot with a payload: nothing is exact, two models must agree."""
     P0, dm = POSES[0], 0.4
@@ -207,7 +207,7 @@ def test_rigid_jacobian_equals_reference_model(name):
 LINEARISED = eqx.filter_jit(bj.linearised_eigenvalues)
 # each controller once (one compilation each), the damping ratio and friction alternating
 ELASTIC_CASES = [(name, (0.1, 0.3)[i % 2], ("none", "smooth")[i % 2])
-                 for i, name in enumerate(bj.CONTROLLERS)]
+                 for i, name in enumerate(bj.PAPER_CONTROLLERS)]
 
 
 @pytest.mark.parametrize("name,zeta,friction", ELASTIC_CASES,

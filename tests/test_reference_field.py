@@ -42,7 +42,7 @@ PLANTS = {  # name: (library plant, reference plant)
        for fr, ms in itertools.product(("smooth", "exact", "none"), ("link", "motor"))},
     "rigid": (bj.RigidPlant(PARAMS, 0.2), rm.RigidPlant(PARAMS.as_dict(), 0.2)),
 }
-CASES = [(pn, cn, s) for pn, cn in itertools.product(PLANTS, bj.CONTROLLERS)
+CASES = [(pn, cn, s) for pn, cn in itertools.product(PLANTS, bj.PAPER_CONTROLLERS)
          for s in (bj.SIGN_MODES if cn in SIGNED else ("tanh",))]
 
 

@@ -130,7 +130,7 @@ def test_parameterisation_found_from_the_controller():
     """The tuner takes the parameterisation the controller class names; the tunable families
     are the registered controllers that name one, and a controller without one is refused."""
     assert FAMILIES == tuple(n for n, c in bj.CONTROLLERS.items() if c.parameterisation is not None)
-    assert set(FAMILIES) == {"smc-bs", "smc", "ctc", "pid-joint", "pid-op"}
+    assert set(FAMILIES) == {"smc-bs", "smc", "ctc", "pid-joint", "pid-op", "composite", "cascade"}
     for name in FAMILIES:
         par = _param(name)
         assert type(par) is bj.controller_class(name).parameterisation and par.name == name

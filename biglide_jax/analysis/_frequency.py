@@ -13,7 +13,7 @@ import math
 import control
 import numpy as np
 
-from ..controllers import CONTROLLERS, DEFAULT_OMEGA, make_controller
+from ..controllers import DEFAULT_OMEGA, PAPER_CONTROLLERS, make_controller
 from ..plants import make_plant
 from ..trajectories import PAPER_TRAJECTORIES
 from ._linear import linearize
@@ -135,7 +135,7 @@ def margin_rows(params, gains_by_controller=None, *, poses=None, omega: float = 
     """
     poses = poses or {"T1 start": PAPER_TRAJECTORIES["T1"][0], "T2 start": PAPER_TRAJECTORIES["T2"][0]}
     plant = make_plant(params, "elastic", 0.0, friction="none")
-    names = list(gains_by_controller) if gains_by_controller else list(CONTROLLERS)
+    names = list(gains_by_controller) if gains_by_controller else list(PAPER_CONTROLLERS)
     rows = []
     for name in names:
         ctrl = make_controller(name, params)

@@ -21,7 +21,8 @@ plants or the laws.
   eigenvalues of :func:`biglide_jax.linearised_eigenvalues`.
 
 Signals: forces ``Gamma_1, Gamma_2``; measurement ``P_x, P_y, dP_x, dP_y, q_1, q_2,
-dq_1, dq_2``; reference ``r_x, r_y``; true pose ``x, y``.
+dq_1, dq_2`` (with the ``both`` measurement also the motor encoders ``qa_1, qa_2, dqa_1,
+dqa_2``); reference ``r_x, r_y``; true pose ``x, y``.
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ from ..trajectories import RefSample
 
 FORCES = ("Gamma_1", "Gamma_2")
 MEASUREMENT = ("P_x", "P_y", "dP_x", "dP_y", "q_1", "q_2", "dq_1", "dq_2")
+MOTOR = ("qa_1", "qa_2", "dqa_1", "dqa_2")  # the motor encoders, with the ``both`` measurement
 REFERENCE = ("r_x", "r_y")
 POSE = ("x", "y")
 OUTPUTS = {"pose": ("P_x", "P_y"), "joint": ("q_1", "q_2")}
@@ -47,11 +49,17 @@ OUTPUTS = {"pose": ("P_x", "P_y"), "joint": ("q_1", "q_2")}
 
 def _measurement_vector(plant, state):
     m = plant.measure(state)
-    return jnp.concatenate([m.P, m.dP, m.q, m.dq])
+    return jnp.concatenate([m.P, m.dP, m.q, m.dq] + ([m.qa, m.dqa] if m.has_motor else []))
 
 
 def _measurement(v):
-    return Measurement(v[0:2], v[2:4], v[4:6], v[6:8])
+    extra = (v[8:10], v[10:12]) if v.shape[0] == 12 else ()
+    return Measurement(v[0:2], v[2:4], v[4:6], v[6:8], *extra)
+
+
+def _measurement_names(plant):
+    """The measurement's signal names: with ``both``, the motor encoders' too."""
+    return MEASUREMENT + (MOTOR if getattr(plant, "measurement", "link") == "both" else ())
 
 
 def _np(a):
@@ -67,7 +75,7 @@ def plant_ss(plant, state, force, *, output: str = "pose", name: str = "plant") 
     state = jnp.asarray(state, dtype=float)
     force = jnp.asarray(force, dtype=float)
     A, B = jax.jacfwd(plant.vector_field, argnums=(0, 1))(state, force)
-    names = MEASUREMENT + POSE
+    names = _measurement_names(plant) + POSE
     C = jax.jacfwd(lambda x: jnp.concatenate([_measurement_vector(plant, x), plant.end_effector(x)]))(state)
     C = _np(C)
     if output != "all":
@@ -93,10 +101,12 @@ def controller_ss(controller, gains, measurement, P0, state, *, name: str = "con
     (Fc, Fr, Fm), (dcc, dcr, dcm) = jax.jacfwd(law, argnums=(0, 1, 2))(c0, P0, m0)
     n = c0.shape[0]
     A = _np(dcc).reshape(n, n)
-    B = np.hstack([_np(dcr).reshape(n, 2), _np(dcm).reshape(n, 8)])
+    nm = m0.shape[0]
+    B = np.hstack([_np(dcr).reshape(n, 2), _np(dcm).reshape(n, nm)])
     C = _np(Fc).reshape(2, n)
     D = np.hstack([_np(Fr), _np(Fm)])
-    return control.ss(A, B, C, D, inputs=list(REFERENCE + MEASUREMENT), outputs=list(FORCES),
+    meas_names = MEASUREMENT + (MOTOR if nm == 12 else ())
+    return control.ss(A, B, C, D, inputs=list(REFERENCE + meas_names), outputs=list(FORCES),
                       name=name)
 
 
@@ -141,7 +151,7 @@ def linearize(plant, P0, controller=None, gains=None, *, output: str = "pose") -
     zero = jnp.zeros(2)
     F = rctrl.force(gains, _measurement(m), RefSample(P0, zero, zero), c)[0]
     Gm = plant_ss(rplant, x, F, output="all", name="plant")
-    loop = -(K[:, len(REFERENCE):] * Gm[:len(MEASUREMENT), :])
+    loop = -(K[:, len(REFERENCE):] * Gm[:len(_measurement_names(rplant)), :])
     closed = control.interconnect([Gm, K], inputs=list(REFERENCE), outputs=list(POSE),
                                   name="closed_loop")
     return LinearModels(plant=G, pose=np.asarray(P0), controller=K, loop=loop,

@@ -106,7 +106,10 @@ def add_plant_options(sp, *, friction: bool = True):
                     help="elastic: actuators joined to the links by spring-dampers (default); "
                          "rigid: the nominal model carrying the payload")
     sp.add_argument("--measure", default="link", choices=list(MEASUREMENTS),
-                    help="what the controller sees: link side P (default) or motor encoders")
+                    help="what the controller sees on the elastic plant: link side P (default), "
+                         "motor encoders (P_hat = DGM(q_a)), or both read together (the link side "
+                         "as with link plus the motor encoders: what the elastic-aware laws "
+                         "composite and cascade need for their joint loop)")
     if friction:
         sp.add_argument("--friction", default="smooth", choices=list(FRICTIONS),
                         help="Stribeck friction variant on the elastic plant (default smooth)")

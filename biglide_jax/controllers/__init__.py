@@ -5,7 +5,10 @@ from __future__ import annotations
 from .._errors import ConfigError, GainError
 from ._base import SIGN_MODES, AbstractController, Gains, switching
 from ._constraint import DEFAULT_EPS_FLOOR, DEFAULT_SWITCHING_MAX, AbstractParameterisation
+from ._cascade import Cascade, CascadeGains, CascadeParameterisation
+from ._composite import Composite, CompositeGains, CompositeParameterisation
 from ._ctc import CTC, CTCGains, CTCParameterisation
+from ._joint import FAST_DAMPING, FAST_RATIO, fast_rule
 from ._pid import PIDGains, PIDJoint, PIDOp, PIDParameterisation
 from ._smc import (
     DEFAULT_EPS, DEFAULT_SWITCHING_GAIN, SMC, SMCBackstepping, SMCBSGains, SMCBSParameterisation,
@@ -15,6 +18,12 @@ from ._smc import (
 CONTROLLERS: dict[str, type[AbstractController]] = {
     c.name: c for c in (PIDJoint, PIDOp, CTC, SMC, SMCBackstepping)
 }
+CONTROLLERS[Composite.name] = Composite  # beyond the paper: elastic-aware (issue 13)
+CONTROLLERS[Cascade.name] = Cascade  # beyond the paper: elastic-aware (issue 13)
+
+# The paper's five laws (its study and claims) and the elastic-aware ones beside them.
+PAPER_CONTROLLERS: tuple[str, ...] = ("pid-joint", "pid-op", "ctc", "smc", "smc-bs")
+ELASTIC_CONTROLLERS: tuple[str, ...] = tuple(c for c in CONTROLLERS if c not in PAPER_CONTROLLERS)
 
 DEFAULT_OMEGA = 10.0  # rad/s, the paper's "reasonable" bandwidth
 
@@ -51,6 +60,9 @@ def check_omega(omega, omega_r, allow_above: bool = False) -> float:
 
 __all__ = [
     "AbstractController", "AbstractParameterisation", "CONTROLLERS", "CTC", "CTCGains",
+    "Cascade", "CascadeGains", "CascadeParameterisation", "Composite", "CompositeGains",
+    "CompositeParameterisation", "ELASTIC_CONTROLLERS", "FAST_DAMPING", "FAST_RATIO",
+    "PAPER_CONTROLLERS", "fast_rule",
     "CTCParameterisation", "DEFAULT_EPS", "DEFAULT_EPS_FLOOR", "DEFAULT_OMEGA",
     "DEFAULT_SWITCHING_GAIN", "DEFAULT_SWITCHING_MAX", "Gains", "PIDGains", "PIDJoint", "PIDOp",
     "PIDParameterisation", "SIGN_MODES", "SMC", "SMCBSGains", "SMCBSParameterisation",

@@ -27,18 +27,34 @@ class Measurement(eqx.Module):
 
     Each field is a pair of rows ``(x, y)`` / ``(q_1, q_2)`` in the core, or a user-layout
     array ``(..., 2)`` when it comes from :meth:`AbstractPlant.measure`.
+
+    ``qa``, ``dqa``: the motor encoders (actuator positions and velocities) when they are
+    read *beside* the link side (the elastic plant's ``both`` measurement), ``None``
+    otherwise. With ``both``, ``P, dP, q, dq`` are exactly the ``link`` measurement and
+    ``qa, dqa`` the ``motor`` measurement's ``q, dq``, so every law that reads only the
+    first four fields runs as with ``link``; the elastic-aware laws read the joint
+    deflection ``qa - q`` and its rate from them.
     """
 
     P: Any
     dP: Any
     q: Any
     dq: Any
+    qa: Any = None
+    dqa: Any = None
+
+    @property
+    def has_motor(self) -> bool:
+        """Whether the motor encoders are read beside the link side (``both``)."""
+        return self.qa is not None
 
     def as_rows(self) -> "Measurement":
-        return Measurement(pair(self.P), pair(self.dP), pair(self.q), pair(self.dq))
+        extra = (pair(self.qa), pair(self.dqa)) if self.has_motor else ()
+        return Measurement(pair(self.P), pair(self.dP), pair(self.q), pair(self.dq), *extra)
 
     def as_arrays(self) -> "Measurement":
-        return Measurement(*(unpair(*pair(v)) for v in (self.P, self.dP, self.q, self.dq)))
+        fields = (self.P, self.dP, self.q, self.dq) + ((self.qa, self.dqa) if self.has_motor else ())
+        return Measurement(*(unpair(*pair(v)) for v in fields))
 
 
 class Limits(NamedTuple):

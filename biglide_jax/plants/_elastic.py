@@ -26,11 +26,15 @@ from ..model._params import as_jnp
 from ._base import AbstractPlant, Measurement, limits
 from ._friction import FRICTION_LAWS, friction_constants
 
-MEASUREMENTS = ("link", "motor")
+MEASUREMENTS = ("link", "motor", "both")
+# link: the linkage side (P, dP and q = IGM(P)); motor: the actuator encoders only
+# (P_hat = DGM(q_a)); both: the two read together (the link side as with link, plus the
+# motor encoders in Measurement.qa, dqa: the joint deflection and its rate follow).
 
 
 class ElasticPlant(AbstractPlant):
-    """Elastic joints, actuator masses and Stribeck friction; ``link`` or ``motor`` sensing."""
+    """Elastic joints, actuator masses and Stribeck friction; ``link``, ``motor`` or ``both``
+    sensing (:data:`MEASUREMENTS`)."""
 
     n_pos = 4
     friction: str = eqx.field(static=True)
@@ -80,8 +84,10 @@ class ElasticPlant(AbstractPlant):
 
     def sense(self, k, t, x):
         qa, dqa = x[0:2], x[4:6]
-        if self.measurement == "link":
+        if self.measurement in ("link", "both"):
             _, q, dq = self._link(k, x)
+            if self.measurement == "both":
+                return Measurement(x[2:4], x[6:8], q, dq, tuple(qa), tuple(dqa))
             return Measurement(x[2:4], x[6:8], q, dq)
         Ph = dgm_rows(k["L"].a2, *qa)
         Ch, _, iyh = strut(k["L"].a2, Ph[1])

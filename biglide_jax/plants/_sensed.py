@@ -29,6 +29,17 @@ def _normal4(key, i):
     return rows(draws.T.reshape((4,) + shape))
 
 
+def _fold(key, stream):
+    """``fold_in(key, stream)`` for one key (shape (2,)) or one per member (shape (B, 2))."""
+    if key.ndim == 1:
+        return jax.random.fold_in(key, stream)
+    flat = key.reshape(-1, key.shape[-1])
+    return jax.vmap(lambda k_: jax.random.fold_in(k_, stream))(flat).reshape(key.shape)
+
+
+MOTOR_STREAM = 1  # the motor encoders' noise comes from fold_in(key, MOTOR_STREAM)
+
+
 class SensedPlant(AbstractPlant):
     """``inner`` with its measured positions quantised to ``quantum`` (m) and noisy.
 
@@ -38,6 +49,11 @@ class SensedPlant(AbstractPlant):
     quantised positions is a controller matter). Quantisation and noise are
     discontinuous in time and state: adaptive solvers step down at each jump, so a sampled
     controller (``sample_rate``) is the natural partner.
+
+    Each encoder has its own noise stream: the link side draws from ``key``, the motor
+    encoders from ``fold_in(key, MOTOR_STREAM)``. With the ``both`` measurement the link
+    fields are therefore exactly what ``link`` gives and the motor fields (``qa``) exactly
+    what ``motor`` gives as ``q``, quantisation and noise included.
     """
 
     inner: AbstractPlant
@@ -68,9 +84,17 @@ class SensedPlant(AbstractPlant):
 
     def sense(self, k, t, x):
         m = self.inner.sense(k["inner"], t, x)
-        n = _normal4(k["key"], jnp.floor(t * k["noise_rate"]).astype(jnp.int32))
+        i = jnp.floor(t * k["noise_rate"]).astype(jnp.int32)
+        motor_only = getattr(self.inner, "measurement", "link") == "motor"
+        key_m = _fold(k["key"], MOTOR_STREAM)
+        n = _normal4(key_m if motor_only else k["key"], i)
         noisy = [_quantise(v, k["quantum"]) + k["noise"] * n_ for v, n_ in zip(m.P + m.q, n)]
-        return Measurement(tuple(noisy[:2]), m.dP, tuple(noisy[2:]), m.dq)
+        if not m.has_motor:
+            return Measurement(tuple(noisy[:2]), m.dP, tuple(noisy[2:]), m.dq)
+        # the motor encoders as the motor measurement reads them (its q: draws 2 and 3)
+        nm = _normal4(key_m, i)[2:]
+        qa = tuple(_quantise(v, k["quantum"]) + k["noise"] * n_ for v, n_ in zip(m.qa, nm))
+        return Measurement(tuple(noisy[:2]), m.dP, tuple(noisy[2:]), m.dq, qa, m.dqa)
 
     def pose(self, k, x):
         return self.inner.pose(k["inner"], x)

@@ -27,7 +27,7 @@ import pandas as pd
 from tqdm.auto import tqdm
 
 from ..analysis import margin_rows
-from ..controllers import CONTROLLERS, DEFAULT_OMEGA, DEFAULT_SWITCHING_GAIN, make_controller, payload_demand
+from ..controllers import DEFAULT_OMEGA, DEFAULT_SWITCHING_GAIN, PAPER_CONTROLLERS as CONTROLLERS, make_controller, payload_demand
 from ..io._plotting import capacity_figure, check_format, criteria_bars, response_figure
 from ..model._params import Params, paper_params
 from ..plants._modes import calibrate_damping, modes
