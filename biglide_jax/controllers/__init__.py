@@ -25,6 +25,12 @@ CONTROLLERS[Cascade.name] = Cascade  # beyond the paper: elastic-aware (issue 13
 PAPER_CONTROLLERS: tuple[str, ...] = ("pid-joint", "pid-op", "ctc", "smc", "smc-bs")
 ELASTIC_CONTROLLERS: tuple[str, ...] = tuple(c for c in CONTROLLERS if c not in PAPER_CONTROLLERS)
 
+
+def design_measurement(name: str) -> str:
+    """The elastic plant's measurement a controller is designed for: ``both`` (motor and
+    link encoders) for the elastic-aware laws, ``link`` for the paper's."""
+    return "both" if name in ELASTIC_CONTROLLERS else "link"
+
 DEFAULT_OMEGA = 10.0  # rad/s, the paper's "reasonable" bandwidth
 
 
@@ -62,7 +68,7 @@ __all__ = [
     "AbstractController", "AbstractParameterisation", "CONTROLLERS", "CTC", "CTCGains",
     "Cascade", "CascadeGains", "CascadeParameterisation", "Composite", "CompositeGains",
     "CompositeParameterisation", "ELASTIC_CONTROLLERS", "FAST_DAMPING", "FAST_RATIO",
-    "PAPER_CONTROLLERS", "fast_rule",
+    "PAPER_CONTROLLERS", "design_measurement", "fast_rule",
     "CTCParameterisation", "DEFAULT_EPS", "DEFAULT_EPS_FLOOR", "DEFAULT_OMEGA",
     "DEFAULT_SWITCHING_GAIN", "DEFAULT_SWITCHING_MAX", "Gains", "PIDGains", "PIDJoint", "PIDOp",
     "PIDParameterisation", "SIGN_MODES", "SMC", "SMCBSGains", "SMCBSParameterisation",

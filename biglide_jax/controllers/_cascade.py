@@ -110,18 +110,19 @@ def triple_pole_gains(omega: float):
 def _solve_k(c2, c1, c0):
     """A root K in (0, c2) of K^3 - c2 K^2 + (c1 - 1) K - c0 (which exists when
     c2 (c1 - 1) > c0): bisection without gradient, then one Newton step for it."""
-    f = lambda K: ((K - c2) * K + (c1 - 1.0)) * K - c0
+    f = lambda K, c2, c1, c0: ((K - c2) * K + (c1 - 1.0)) * K - c0
+    s2, s1, s0 = (jax.lax.stop_gradient(c) for c in (c2, c1, c0))
 
     def body(_, lohi):
         lo, hi = lohi
         mid = 0.5 * (lo + hi)
-        neg = f(mid) < 0
+        neg = f(mid, s2, s1, s0) < 0
         return jnp.where(neg, mid, lo), jnp.where(neg, hi, mid)
 
-    lo, hi = jax.lax.fori_loop(0, 60, body, jax.lax.stop_gradient((jnp.zeros_like(c2), c2)))
-    K0 = jax.lax.stop_gradient(0.5 * (lo + hi))
-    df = (3.0 * K0 - 2.0 * c2) * K0 + (c1 - 1.0)
-    return K0 - (f(K0) - jax.lax.stop_gradient(f(K0))) / jax.lax.stop_gradient(df)
+    lo, hi = jax.lax.fori_loop(0, 60, body, (jnp.zeros_like(s2), s2))
+    K0 = 0.5 * (lo + hi)
+    df = (3.0 * K0 - 2.0 * s2) * K0 + (s1 - 1.0)
+    return K0 - (f(K0, c2, c1, c0) - f(K0, s2, s1, s0)) / df
 
 
 class CascadeParameterisation(AbstractParameterisation):

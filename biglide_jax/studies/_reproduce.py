@@ -10,6 +10,9 @@
 4. the linearised closed-loop eigenvalues at the start poses, which explain the
    divergences, and the loop-at-a-time gain and phase margins of the paper's gains (and
    of the tuned ones) there;
+5. beyond the paper, the same for the elastic-aware laws (``composite``, ``cascade``,
+   measurement ``both``; ``_elastic_study.py``), and which controller to pick on this
+   robot (a row of the claims table);
 
 and writes ``metrics.csv``, ``metrics_rigid.csv``, ``sensitivity.csv``,
 ``capacity.csv``, figures like the paper's Figs 3-8, and ``report.md``.
@@ -27,7 +30,10 @@ import pandas as pd
 from tqdm.auto import tqdm
 
 from ..analysis import margin_rows
-from ..controllers import DEFAULT_OMEGA, DEFAULT_SWITCHING_GAIN, PAPER_CONTROLLERS as CONTROLLERS, make_controller, payload_demand
+from ..controllers import (
+    DEFAULT_OMEGA, DEFAULT_SWITCHING_GAIN, PAPER_CONTROLLERS as CONTROLLERS, design_measurement,
+    make_controller, payload_demand,
+)
 from ..io._plotting import capacity_figure, check_format, criteria_bars, response_figure
 from ..model._params import Params, paper_params
 from ..plants._modes import calibrate_damping, modes
@@ -35,6 +41,7 @@ from ..sim._batch import criteria_rows, run_batch
 from ..sim._closedloop import SolverConfig, linearised_eigenvalues
 from ..trajectories._trajectories import PAPER_TRAJECTORIES, paper_trajectory
 from ._capacity import payload_capacity
+from ._elastic_study import elastic_section, n_rollouts, section_lines
 from ._simulate import make_plant
 from ._table import CRITERIA_TYPES, typed_frame
 from ._tuned import targets, tuned_gains_from_dir
@@ -51,15 +58,17 @@ def _with_zeta(params: Params, zeta: float) -> Params:
     return params.replace(zeta_t=zeta, b_t=calibrate_damping(params, zeta))
 
 
-def study(params, kind, controllers, trajectories, dms, *, measurement="link", gains=None,
+def study(params, kind, controllers, trajectories, dms, *, measurement=None, gains=None,
           omega=DEFAULT_OMEGA, progress=None, solver=SolverConfig()):
-    """Criteria rows and time series for controllers x trajectories x dms on one plant."""
+    """Criteria rows and time series for controllers x trajectories x dms on one plant
+    (``measurement`` None: each controller's design measurement, ``design_measurement``)."""
     rows, series = [], {}
     for name in controllers:
         ctrl = make_controller(name, params)
         members = [(t, dm) for t in trajectories for dm in dms]
         trajs = [paper_trajectory(t) for t, _ in members]
-        plants = [make_plant(params, kind, dm, measurement=measurement) for _, dm in members]
+        meas = design_measurement(name) if measurement is None else measurement
+        plants = [make_plant(params, kind, dm, measurement=meas) for _, dm in members]
         g = [gains[name] if gains else ctrl.default_gains(omega, tr.start) for tr in trajs]
         out = run_batch(plants, ctrl, g, trajs, n_save=N_SAVE, progress=progress, solver=solver)
         for i, ((t, dm), row) in enumerate(zip(members, criteria_rows(out))):
@@ -203,7 +212,8 @@ def reproduce(out_dir="results/reproduce", params: Params | None = None, *, prog
     n_tuned = len(tuned["elastic"]) + len(tuned["rigid"])
     n_runs = (len(ctrls) * per_ctrl * (2 + len(ZETAS) * len(SENSITIVITY_MEASUREMENTS) - 1)
               + 2 * len(ctrls) * 8 * (1 + capacity_iters)
-              + n_tuned * (per_ctrl + 8 * (1 + capacity_iters)))
+              + n_tuned * (per_ctrl + 8 * (1 + capacity_iters))
+              + n_rollouts(capacity_iters, len(trajs), len(dms)))
     bar = tqdm(total=n_runs, desc="reproduce", unit="rollout", disable=not progress)
 
     rows_e, series_e = study(params, "elastic", ctrls, trajs, dms, progress=bar)
@@ -214,8 +224,11 @@ def reproduce(out_dir="results/reproduce", params: Params | None = None, *, prog
                                                             progress=bar)
     rows_e, rows_r = rows_e + tuned_rows["elastic"], rows_r + tuned_rows["rigid"]
     series_e, series_r = {**series_e, **tuned_series["elastic"]}, {**series_r, **tuned_series["rigid"]}
-    _write_csv(out / "metrics.csv", rows_e, METRIC_COLUMNS + ["t_end"])
-    _write_csv(out / "metrics_rigid.csv", rows_r, METRIC_COLUMNS + ["t_end"])
+    # Beyond the paper: the elastic-aware laws (measurement both), their own section
+    sec = elastic_section(params, out, trajs=trajs, dms=dms, progress=bar,
+                          capacity_iters=capacity_iters, fig_format=fig_format)
+    _write_csv(out / "metrics.csv", rows_e + sec["rows_e"], METRIC_COLUMNS + ["t_end"])
+    _write_csv(out / "metrics_rigid.csv", rows_r + sec["rows_r"], METRIC_COLUMNS + ["t_end"])
 
     sens_rows = []
     for zeta in ZETAS:
@@ -236,7 +249,7 @@ def reproduce(out_dir="results/reproduce", params: Params | None = None, *, prog
         for name, (g, _) in tuned[kind].items():
             cap_traj[kind][name + TUNED_SUFFIX] = payload_capacity(
                 params, kind, name, dm_max=dm_max, iters=capacity_iters, progress=bar,
-                gains={t: g for t in trajs})
+                gains={t: g for t in trajs}, measurement=design_measurement(name))
     bar.close()
     cap = {kind: {c: min(v.values()) for c, v in d.items()} for kind, d in cap_traj.items()}
     with open(out / "capacity.csv", "w", newline="") as fh:
@@ -245,6 +258,9 @@ def reproduce(out_dir="results/reproduce", params: Params | None = None, *, prog
         for kind, d in cap_traj.items():
             for c, v in d.items():
                 w.writerow([kind, c, *(v[t] for t in trajs), cap[kind][c]])
+        for kind, d in sec["cap_traj"].items():
+            for c, v in d.items():
+                w.writerow([kind, c, *(v[t] for t in trajs), sec["cap"][kind][c]])
 
     figures = []
     for kind, series, rows in (("elastic", series_e, rows_e), ("rigid", series_r, rows_r)):
@@ -265,21 +281,31 @@ def reproduce(out_dir="results/reproduce", params: Params | None = None, *, prog
     eig = _eigen_table(params)
     margins = _margin_table(params, tuned["elastic"])
     elapsed = time.perf_counter() - t_start
-    report = _report(params, rows_e, rows_r, sens_rows, cap, cap_traj, eig,
-                     _claims(rows_e, rows_r, series_e, series_r, cap), figures, elapsed,
-                     tuned=tuned, margins=margins)
+    new_lines, (pick, table, target) = section_lines(params, sec, rows_e, rows_r)
+    claims = _claims(rows_e, rows_r, series_e, series_r, cap) + [_pick_claim(pick, table, target)]
+    report = _report(params, rows_e, rows_r, sens_rows, cap, cap_traj, eig, claims, figures, elapsed,
+                     tuned=tuned, margins=margins, extra=new_lines)
     (out / "report.md").write_text(report)
     summary = dict(out=str(out), rollouts=n_runs, seconds=round(elapsed, 1),
                    stable_elastic=sum(r["stable"] for r in rows_e if r["controller"] in ctrls),
                    stable_rigid=sum(r["stable"] for r in rows_r if r["controller"] in ctrls),
-                   runs_per_plant=len(ctrls) * per_ctrl, capacity_kg=cap, figures=len(figures))
+                   runs_per_plant=len(ctrls) * per_ctrl, capacity_kg=cap,
+                   figures=len(figures) + len(sec["figures"]),
+                   elastic_aware=dict(
+                       pick=pick, capacity_kg=sec["cap"],
+                       stable_elastic=sum(r["stable"] for r in sec["rows_e"]),
+                       stable_rigid=sum(r["stable"] for r in sec["rows_r"]),
+                       target_iae=target[0],
+                       summed_iae={c: v[0] if v[2] == v[3] else None for c, v in table.items()},
+                       summed_isv={c: v[1] if v[2] == v[3] else None for c, v in table.items()}))
     if n_tuned:
         summary["tuned"] = {kind: {n + TUNED_SUFFIX: dict(
             source=src, capacity_kg=cap[kind][n + TUNED_SUFFIX],
             stable=sum(r["stable"] for r in tuned_rows[kind] if r["controller"] == n + TUNED_SUFFIX))
             for n, (_, src) in d.items()} for kind, d in tuned.items()}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    runs = [dict(plant=kind, **r) for kind, rows in (("elastic", rows_e), ("rigid", rows_r)) for r in rows]
+    runs = [dict(plant=kind, **r) for kind, rows in (("elastic", rows_e + sec["rows_e"]),
+                                                     ("rigid", rows_r + sec["rows_r"])) for r in rows]
     return typed_frame(runs, {"plant": "str", "controller": "str", "trajectory": "str", "dm": "float64",
                               **CRITERIA_TYPES, "t_end": "float64"}, summary)
 
@@ -373,8 +399,24 @@ def _tuned_section(rows_by_plant: dict, cap: dict, tuned: dict) -> list[str]:
     return lines + [""]
 
 
+def _pick_claim(pick, table, target):
+    """The claims table's row on which controller to pick (beyond the paper)."""
+    if pick is None:
+        return ("Which controller to pick on this robot (beyond the paper)", "none",
+                "no controller is stable on all eight runs T1-T4 x dm {0, 0.816} on the elastic plant")
+    iae, isv = table[pick][0], table[pick][1]
+    others = [c for c, v in table.items() if v[2] == v[3] and c != pick]
+    return ("Which controller to pick on this robot (beyond the paper)", f"`{pick}`",
+            f"stable on all eight runs on the elastic plant with the smallest summed IAE "
+            f"({_fmt(iae)} m s, ISV {_fmt(isv)} N² s"
+            + (f"; also stable on all eight: {', '.join(others)}" if others else "; no other is")
+            + f"); target (smc-bs on the rigid plant): {_fmt(target[0])} m s, "
+            + ("met" if iae <= target[0] else "not met")
+            + "; see the section Beyond the paper")
+
+
 def _report(params, rows_e, rows_r, sens_rows, cap, cap_traj, eig, claims, figures, elapsed,
-            tuned=None, margins=()):
+            tuned=None, margins=(), extra=()):
     m_ref = modes(params)
     m_low = modes(params, PAPER_TRAJECTORIES["T1"][0])
     m_pay = modes(params, PAPER_TRAJECTORIES["T1"][0], float(params.dm_paper))
@@ -523,6 +565,7 @@ def _report(params, rows_e, rows_r, sens_rows, cap, cap_traj, eig, claims, figur
     ]
     if tuned and any(tuned.values()):
         lines += _tuned_section({"elastic": rows_e, "rigid": rows_r}, cap, tuned)
+    lines += list(extra)
     lines += [
         "## Figures",
         "",
