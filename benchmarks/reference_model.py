@@ -435,24 +435,32 @@ def _linkage_masses(md, m):
     return m, md["m1"] - md["m_a"], md["m2"] - md["m_a"]
 
 
+def _deflection_filter(md, Gt, d):
+    """d' of the deflection reference: k_t d + b_t d' = Gt (b_t floored at 1e-3 k_t)."""
+    return (Gt - md["k_t"] * d) / max(md["b_t"], 1e-3 * md["k_t"])
+
+
 def _composite(md, sign, g, meas, ref, c):
-    """ctc's Gamma_s plus, with motor encoders, kf (q + Gt_d / k_t - qa) + kv (dq - dqa),
-    Gt_d = M_L lam + N_L (the linkage's share of the rigid law)."""
+    """ctc's Gamma_s plus, with motor encoders, kf (q + d - qa) + kv (dq + d' - dqa), where
+    the deflection reference d follows k_t d + b_t d' = Gt_d = M_L lam + N_L (the linkage's
+    share of the rigid law); c = (int e, d)."""
     Pd, dPd, ddPd = ref
     e = Pd - meas.P
     de = dPd - meas.dP
-    lam = ddPd + g["kd"] * de + g["kp"] * e + g["ki"] * c
+    lam = ddPd + g["kd"] * de + g["kp"] * e + g["ki"] * c[0:2]
     Gs = apply_model(md, nominal_masses(md), meas.P, meas.dP, lam)
-    if meas.qa is None:
-        return Gs, e
     Gt = apply_model(md, _linkage_masses(md, md["m"]), meas.P, meas.dP, lam)
-    q_ref = meas.q + Gt / md["k_t"]
-    return Gs + g["kf"] * (q_ref - meas.qa) + g["kv"] * (meas.dq - meas.dqa), e
+    dd = _deflection_filter(md, Gt, c[2:4])
+    if meas.qa is None:
+        return Gs, np.concatenate([e, dd])
+    force = (Gs + g["kf"] * (meas.q + c[2:4] - meas.qa)
+             + g["kv"] * (meas.dq + dd - meas.dqa))
+    return force, np.concatenate([e, dd])
 
 
-def _op_inertia(md, P):
-    """Lambda = J^T M of the nominal model (symmetric), as ((l11, l12), (l21, l22))."""
-    (m11, m12, m21, m22), _ = model_terms(md, P[1], 0.0 * P[1], *nominal_masses(md))
+def _op_inertia(md, P, masses):
+    """Lambda = J^T M of the model with ``masses`` (symmetric), as ((l11, l12), (l21, l22))."""
+    (m11, m12, m21, m22), _ = model_terms(md, P[1], 0.0 * P[1], *masses)
     r = P[1] / strut_c(md["a"], P[1])
     return (m11 + m21, m12 + m22), (r * (m11 - m21), r * (m12 - m22))
 
@@ -460,37 +468,43 @@ def _op_inertia(md, P):
 def _cascade(md, sign, g, meas, ref, c):
     """Adaptive smc-bs -> joint force -> motor loop (the library's ``_cascade`` docstring).
 
-    c = (d_x, d_y) (N): the estimated payload m_hat = d_y / g is added to the platform's
-    mass in the model (with g = 0, d_y is a plain force); d' = -Lambda (ka S)."""
+    c = (d_x, d_y, r_1, r_2): the estimate (N), whose m_hat = d_y / g is added to the
+    platform's mass in the model (with g = 0, d_y is a plain force), d' = -Lambda (ka S);
+    and the deflection reference r, k_t r + b_t r' = Gt_d."""
     Pd, dPd, ddPd = ref
     e = meas.P - Pd
     de = meas.dP - dPd
     S = de + g["k"] * e
     psi = ddPd - g["k"] * de - e - g["gamma"] * switching(S, g["eps"], sign) - g["beta"] * S
+    r = c[2:4]
     if md["g"] > 0:
         m_hat, extra = c[1] / md["g"], _vec(c[0], 0.0 * c[1])
     else:
         m_hat, extra = 0.0 * c[1], _vec(c[0], c[1])
     m0, m1, m2 = nominal_masses(md)
     Gs = apply_model(md, (m0 + m_hat, m1, m2), meas.P, meas.dP, psi) + joint_force(md["a"], meas.P, extra)
-    (l11, l12), (l21, l22) = _op_inertia(md, meas.P)
+    # what the estimate's force accelerates: the linkage alone when the motor loop delivers
+    # the joint force (motor encoders read), the whole robot otherwise
+    masses = nominal_masses(md) if meas.qa is None else _linkage_masses(md, m0)
+    (l11, l12), (l21, l22) = _op_inertia(md, meas.P, masses)
     w = g["ka"] * S
-    dc = -_vec(l11 * w[0] + l12 * w[1], l21 * w[0] + l22 * w[1])
-    if meas.qa is None:
-        return Gs, dc
     Gt = (apply_model(md, _linkage_masses(md, m0 + m_hat), meas.P, meas.dP, psi)
           + joint_force(md["a"], meas.P, extra))
+    dr = _deflection_filter(md, Gt, r)
+    dc = np.concatenate([-_vec(l11 * w[0] + l12 * w[1], l21 * w[0] + l22 * w[1]), dr])
+    if meas.qa is None:
+        return Gs, dc
     ddq = _commanded_joint_acceleration(md["a"], meas.P, meas.dP, psi)
     spring = md["k_t"] * (meas.qa - meas.q) + md["b_t"] * (meas.dqa - meas.dq)
     wf, zf = g["wf"], g["zf"]
-    motor = ddq + wf * wf * (meas.q + Gt / md["k_t"] - meas.qa) + 2.0 * zf * wf * (meas.dq - meas.dqa)
+    motor = ddq + wf * wf * (meas.q + r - meas.qa) + 2.0 * zf * wf * (meas.dq + dr - meas.dqa)
     return spring + md["b"] * meas.dqa + md["m_a"] * motor, dc
 
 
 # name: (law, size of the controller state)
 LAWS = {"pid-joint": (_pid_joint, 2), "pid-op": (_pid_op, 2), "ctc": (_ctc, 2),
-        "smc": (_smc, 0), "smc-bs": (_smc_bs, 0), "composite": (_composite, 2),
-        "cascade": (_cascade, 2)}
+        "smc": (_smc, 0), "smc-bs": (_smc_bs, 0), "composite": (_composite, 4),
+        "cascade": (_cascade, 4)}
 
 
 @dataclasses.dataclass(frozen=True)

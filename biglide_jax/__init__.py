@@ -30,7 +30,8 @@ from .trajectories import (
 )
 from .controllers import (
     CONTROLLERS, CTC, DEFAULT_OMEGA, ELASTIC_CONTROLLERS, PAPER_CONTROLLERS, SIGN_MODES, SMC,
-    AbstractController, Cascade, CascadeGains, Composite, CompositeGains, CTCGains, Gains,
+    FAST_DAMPING, FAST_RATIO, AbstractController, Cascade, CascadeGains, Composite, CompositeGains,
+    CTCGains, Gains,
     PIDGains, PIDJoint, PIDOp, SMCBackstepping, SMCBSGains, SMCGains, check_omega,
     controller_class, make_controller, payload_demand, switching,
 )

@@ -108,11 +108,11 @@ def test_new_laws_degrade_without_motor_encoders():
     comp, ctc = bj.make_controller("composite", PARAMS), bj.make_controller("ctc", PARAMS)
     gc = comp.default_gains(10.0, jnp.array([0.0, 0.04]))
     gt = bj.CTCGains(kp=gc.kp, kd=gc.kd, ki=gc.ki)
-    z = jnp.array([1e-3, -2e-3])
+    z = jnp.array([1e-3, -2e-3, 0.01, -0.02])
     Fc, dc = comp.force(gc, link.measure(x), ref, z)
-    Ft, dt = ctc.force(gt, link.measure(x), ref, z)
+    Ft, dt = ctc.force(gt, link.measure(x), ref, z[:2])
     np.testing.assert_allclose(np.asarray(Fc), np.asarray(Ft), rtol=1e-14, atol=1e-14)
-    np.testing.assert_array_equal(np.asarray(dc), np.asarray(dt))
+    np.testing.assert_array_equal(np.asarray(dc)[:2], np.asarray(dt))
     Fb, _ = comp.force(gc, both.measure(x), ref, z)
     assert np.max(np.abs(np.asarray(Fb) - np.asarray(Ft))) > 1e-3
     casc = bj.make_controller("cascade", PARAMS)
@@ -220,13 +220,15 @@ def closed_loop_eigenvalues(plant, ctrl, gains, P0):
 @pytest.mark.parametrize("P0", (P_T1, P_HIGH), ids=("T1-start", "high"))
 def test_rigid_jacobian_poles_equal_design(name, P0):
     """On the rigid plant (no motor encoders: the slow law alone) the whole loop's
-    eigenvalues are the design's slow poles, to 1e-8."""
+    eigenvalues are the design's slow poles, to 1e-8, and the deflection filter's pair at
+    -k_t / b_t (its states drive nothing there)."""
     ctrl = bj.make_controller(name, PARAMS)
     g = design_gains(name, ctrl)
     want = np.asarray(ctrl.poles(g, jnp.asarray(P0)))
     matched(want.ravel(), np.concatenate(CUBIC_POLES), 1e-9)
     ev, _ = closed_loop_eigenvalues(bj.RigidPlant(PARAMS, 0.0), ctrl, g, P0)
-    matched(ev, want, 1e-8)
+    filt = -float(PARAMS.k_t) / float(PARAMS.b_t)
+    matched(ev, np.concatenate([want.ravel(), [filt, filt]]), 1e-8)
 
 
 def _faster(name, ctrl, g, factor):
@@ -251,17 +253,18 @@ def _slow_deviation(ev, want):
     return worst
 
 
-# Where the default fast-loop rule leaves the slow poles, and how they converge (measured:
-# see the test's assertions; singular perturbation predicts O((omega / omega_f)^2)).
-SLOW_TOL = {"composite": 0.15, "cascade": 0.15}
+# Where the default fast-loop rule (omega_f = 3 omega_r) leaves the slow poles of the
+# distinct design set, as the largest relative distance (measured at both poses: composite
+# 0.254, cascade 0.083 to 0.088; with the joint loop 4x faster 0.011 and 0.006).
+SLOW_TOL = {"composite": 0.3, "cascade": 0.1}
 
 
 @pytest.mark.parametrize("name", NEW)
 def test_elastic_slow_poles_near_design_and_converge(name):
     """Elastic plant, ``both``, friction off, dm = 0, at T1's start: every eigenvalue of the
     closed loop is stable, the slow ones lie within SLOW_TOL of the design poles and move
-    towards them as the joint loop is made 4x faster; the fast ones are above the slow
-    bound omega_r / 2."""
+    towards them (tenfold at least) as the joint loop is made 4x faster; the others (joint
+    loop, deflection filter) are above the slow bound omega_r / 2."""
     ctrl = bj.make_controller(name, PARAMS)
     plant = bj.ElasticPlant(PARAMS, 0.0, friction="none", measurement="both")
     g = design_gains(name, ctrl)
@@ -272,7 +275,7 @@ def test_elastic_slow_poles_near_design_and_converge(name):
     ev4, _ = closed_loop_eigenvalues(plant, ctrl, _faster(name, ctrl, g, 4.0), P_T1)
     d4 = _slow_deviation(ev4, want)
     assert d1 <= SLOW_TOL[name], (d1, sorted(ev, key=abs))
-    assert d4 < 0.25 * d1 + 1e-6, (d1, d4)
+    assert d4 < 0.1 * d1 + 1e-6, (d1, d4)
     fast = sorted(ev, key=abs)[want.size:]
     assert min(abs(v) for v in fast) > 0.5 * float(PARAMS.omega_r), fast
 
@@ -340,7 +343,7 @@ def test_rollout_matches_reference_model(case):
                   solver=SOLVER)
     gd = {k: np.asarray(getattr(g, k), float) for k in g.KEYS}
     rc = rm.Controller(name, PD, "tanh")
-    kw = dict(x0=ref.rest_state(P0), c0=np.zeros(2), method="DOP853", rtol=1e-10, atol=1e-13)
+    kw = dict(x0=ref.rest_state(P0), c0=np.zeros(ctrl.n_state), method="DOP853", rtol=1e-10, atol=1e-13)
     traj = rm.Quintic(P0, P1, tm)
     want = (rm.rollout(ref, rc, gd, traj, HORIZON, events=True, **kw) if rate is None
             else rm.sampled_rollout(ref, rc, gd, traj, HORIZON, rate, events=True, **kw))

@@ -14,7 +14,10 @@ that is, :math:`\hat d_y` is the weight of an estimated payload :math:`\hat m` t
 law also accelerates, so the compensation follows the pose (the load the nominal model
 lacks, :math:`J^{-T}(0, \Delta m\,g)`, grows as :math:`C/y` near the low singularity) and
 the motion. It adapts as :math:`\dot{\hat d} = -\Lambda(\hat P)\,\mathrm{diag}(k_a)\,S`
-(:math:`\Lambda = J^T M` the nominal operational inertia): in acceleration units
+(:math:`\Lambda = J^T M` the nominal operational inertia of what the estimate's force
+accelerates: the linkage alone, :math:`J^T M_L`, when the joint loop runs, since the
+motor loop then delivers the joint force to the linkage; the whole robot without the
+motor encoders): in acceleration units
 :math:`w = \Lambda^{-1}\hat F` each axis then has :math:`\dot w = -k_a S`, so the nominal
 linear error dynamics decouple per axis,
 :math:`\dot e = S - Ke`, :math:`\dot S = -e - \beta_e S + \tilde w`,
@@ -40,16 +43,19 @@ actuator's share (:mod:`._joint`).
 
 **Fast (motor) loop**, from the motor encoders read beside the link (``both``): the
 measured spring force fed forward and a collocated PD on the actuator around the motor
-reference :math:`q_{a,ref} = q + \Gamma_{t,d}/k_t`:
+reference :math:`q_{a,ref} = q + \delta_r`, the deflection that transmits
+:math:`\Gamma_{t,d}` through spring and damper (:mod:`._joint`:
+:math:`k_t\delta_r + b_t\dot\delta_r = \Gamma_{t,d}`, at rest the static deflection
+:math:`\Gamma_{t,d}/k_t`):
 
 .. math::
 
     \Gamma = \hat\Gamma_t + b\,\dot q_a + m_a\big[\ddot q_{cmd}
-    + \omega_f^2 (q_{a,ref} - q_a) + 2\zeta_f\omega_f(\dot q - \dot q_a)\big],
+    + \omega_f^2 (q + \delta_r - q_a) + 2\zeta_f\omega_f(\dot q + \dot\delta_r - \dot q_a)\big],
     \qquad \hat\Gamma_t = k_t(q_a - q) + b_t(\dot q_a - \dot q).
 
 With the spring force cancelled the actuator is a free mass under the PD, so its pair
-(link held) sits at the rule's :math:`\omega_f = 2\omega_r`, :math:`\zeta_f = 0.7`
+(link held) sits at the rule's :math:`\omega_f = 3\omega_r` (87 rad/s), :math:`\zeta_f = 0.7`
 (``wf``, ``zf``; nominal ``m_a``, ``b``, ``k_t``, ``b_t`` only).
 
 Without the motor encoders (``link``, ``motor``, the rigid plant) the law is its slow
@@ -69,12 +75,12 @@ import numpy as np
 from .._errors import GainError
 from .._rows import each
 from ..model._kinematics import joint_force_rows, operational_force_rows, strut
-from ..model._dynamics import mass_and_forces
+from ..model._dynamics import linkage, mass_and_forces
 from ._base import AbstractController, Gains, computed_force, switch
 from ._constraint import (
     DELTA, AbstractParameterisation, bisect_segment, companion_roots, cubic, cubic_inv, sig_inv,
 )
-from ._joint import fast_rule, joint_acceleration, motor_pair_poles, spring_force
+from ._joint import deflection_rate, fast_rule, joint_acceleration, motor_pair_poles, spring_force
 from ._smc import DEFAULT_EPS
 
 SWITCH_SHARE = 0.5  # of beta_e given to gamma/eps by the pole placement
@@ -184,7 +190,12 @@ class Cascade(AbstractController):
     name = "cascade"
     gains_type = CascadeGains
     parameterisation = CascadeParameterisation
-    n_state = 2  # the operational-space force estimate (d_x, d_y), N
+    n_state = 4  # the operational-space force estimate (d_x, d_y) in N, delta_r (2) in m
+
+    def prepare(self, gains) -> dict:
+        k = super().prepare(gains)
+        k["L_link"] = linkage(self.model, without_actuators=True)
+        return k
 
     def law(self, k, meas, ref, state):
         g, L, p = k["g"], k["L"], self.model
@@ -195,23 +206,25 @@ class Cascade(AbstractController):
                    - gam * switch(S_, ie, self.sign) - beta * S_,
                    ref.ddP, g["k"], de, e, g["gamma"], S, g["ieps"], g["beta"])
         ig = jnp.where(p.g > 0, 1.0 / jnp.where(p.g > 0, p.g, 1.0), 0.0)
-        m_hat = state[1] * ig
-        F_hat = (state[0] + m_hat * psi[0], state[1] + m_hat * psi[1])
+        d_hat, dr = state[:2], state[2:]
+        m_hat = d_hat[1] * ig
+        F_hat = (d_hat[0] + m_hat * psi[0], d_hat[1] + m_hat * psi[1])
         y = meas.P[1]
         C, _, iy = strut(L.a2, y)
         slow = each(lambda a, b: a + b, computed_force(L, meas, psi), joint_force_rows(C, iy, F_hat))
-        lxx, lxy, lyx, lyy = _inertia_columns(L, meas)
+        lxx, lxy, lyx, lyy = _inertia_columns(k["L_link"] if meas.has_motor else L, meas)
         wS = each(lambda ka, s: ka * s, g["ka"], S)
         dd = (-(lxx * wS[0] + lxy * wS[1]), -(lyx * wS[0] + lyy * wS[1]))
-        if not meas.has_motor:
-            return slow, dd
         ddq = joint_acceleration(L, meas, psi)
+        ddr = deflection_rate(p, each(lambda Gs, a: Gs - p.m_a * a, slow, ddq), dr)
+        if not meas.has_motor:
+            return slow, dd + ddr
         gt = spring_force(p, meas)
-        force = each(lambda Gs, a, q, qa, dq, dqa, gt_, wf, zf:
-                     gt_ + p.b * dqa + p.m_a * (a + wf * wf * (q + (Gs - p.m_a * a) / p.k_t - qa)
-                                                + 2.0 * zf * wf * (dq - dqa)),
-                     slow, ddq, meas.q, meas.qa, meas.dq, meas.dqa, gt, g["wf"], g["zf"])
-        return force, dd
+        force = each(lambda a, q, d, qa, dq, dd_, dqa, gt_, wf, zf:
+                     gt_ + p.b * dqa + p.m_a * (a + wf * wf * (q + d - qa)
+                                                + 2.0 * zf * wf * (dq + dd_ - dqa)),
+                     ddq, meas.q, dr, meas.qa, meas.dq, ddr, meas.dqa, gt, g["wf"], g["zf"])
+        return force, dd + ddr
 
     def default_gains(self, omega, P0):
         K, be, ka = triple_pole_gains(omega)

@@ -8,12 +8,13 @@ payload). The fast part acts on the joint, from the motor encoders read beside t
 
 .. math::
 
-    \Gamma = \Gamma_s + k_f\,(q_{a,ref} - q_a) + k_v\,(\dot q - \dot q_a), \qquad
-    q_{a,ref} = q + \Gamma_{t,d} / k_t, \quad
-    \Gamma_{t,d} = \Gamma_s - m_a \ddot q_{cmd}
+    \Gamma = \Gamma_s + k_f\,(q + \delta_r - q_a) + k_v\,(\dot q + \dot\delta_r - \dot q_a),
+    \qquad k_t\delta_r + b_t\dot\delta_r = \Gamma_{t,d} = \Gamma_s - m_a \ddot q_{cmd}
 
 (:mod:`._joint`: :math:`\Gamma_{t,d} = M_L\lambda + N_L` is the force the springs must
-transmit, so :math:`q_{a,ref}` holds the static and dynamic deflection). Both fast terms
+transmit, and the motor reference :math:`q + \delta_r` holds the static and dynamic
+deflection that transmits it through spring and damper; ``delta_r`` is two controller
+states, after the two integrators of ``ctc``). Both fast terms
 vanish on the slow manifold, where the actuator sits at :math:`q_{a,ref}` and moves with
 the joint: there the loop is the rigid one, and its slow poles are ``ctc``'s, the roots
 of :math:`s^3 + k_d s^2 + k_p s + k_i` (triple at :math:`-\omega` by default, as
@@ -21,9 +22,10 @@ of :math:`s^3 + k_d s^2 + k_p s + k_i` (triple at :math:`-\omega` by default, as
 \dot q`), :math:`k_f` stiffens it. Measured at the actuator, both are collocated.
 
 Fast-loop rule (:func:`._joint.fast_rule`): the actuator's pair with the link held,
-:math:`m_a s^2 + (k_v + b_t)s + (k_f + k_t)`, at :math:`\omega_f = 2\omega_r`, damping
+:math:`m_a s^2 + (k_v + b_t)s + (k_f + k_t)`, at :math:`\omega_f = 3\omega_r` (87 rad/s), damping
 ratio 0.7: :math:`k_f = m_a\omega_f^2 - k_t`, :math:`k_v = 2\zeta_f\omega_f m_a - b_t`
-(nominal ``m_a``, ``k_t``, ``b_t``; never negative).
+(nominal ``m_a``, ``k_t``, ``b_t``; never negative). The gains ``kf``, ``kv`` and the
+filter use the nominal joint only: no payload, the calibrated ``k_t`` and ``b_t``.
 
 Without the motor encoders (``link``, ``motor``, the rigid plant, whose joints are
 rigid) the fast part is left out and the law is ``ctc``'s exactly: it degrades to the
@@ -41,7 +43,7 @@ import numpy as np
 from .._rows import each
 from ._base import AbstractController, Gains, computed_force
 from ._constraint import AbstractParameterisation, cubic, cubic_inv
-from ._joint import fast_rule, joint_acceleration, motor_pair_poles
+from ._joint import deflection_rate, fast_rule, joint_acceleration, motor_pair_poles
 
 
 class CompositeGains(Gains):
@@ -88,23 +90,25 @@ class Composite(AbstractController):
     name = "composite"
     gains_type = CompositeGains
     parameterisation = CompositeParameterisation
-    n_state = 2
+    n_state = 4  # int e (2), the deflection reference delta_r (2)
 
     def law(self, k, meas, ref, state):
         g, L = k["g"], k["L"]
+        integral, dr = state[:2], state[2:]
         e = each(lambda r, m: r - m, ref.P, meas.P)
         de = each(lambda r, m: r - m, ref.dP, meas.dP)
         lam = each(lambda dd, kd, de_, kp, e_, ki, c: dd + kd * de_ + kp * e_ + ki * c,
-                   ref.ddP, g["kd"], de, g["kp"], e, g["ki"], state)
+                   ref.ddP, g["kd"], de, g["kp"], e, g["ki"], integral)
         slow = computed_force(L, meas, lam)
-        if not meas.has_motor:
-            return slow, e
         p = self.model
         ddq = joint_acceleration(L, meas, lam)
-        force = each(lambda Gs, a, q, qa, dq, dqa, kf, kv:
-                     Gs + kf * (q + (Gs - p.m_a * a) / p.k_t - qa) + kv * (dq - dqa),
-                     slow, ddq, meas.q, meas.qa, meas.dq, meas.dqa, g["kf"], g["kv"])
-        return force, e
+        ddr = deflection_rate(p, each(lambda Gs, a: Gs - p.m_a * a, slow, ddq), dr)
+        if not meas.has_motor:
+            return slow, tuple(e) + ddr
+        force = each(lambda Gs, q, d, qa, dq, dd, dqa, kf, kv:
+                     Gs + kf * (q + d - qa) + kv * (dq + dd - dqa),
+                     slow, meas.q, dr, meas.qa, meas.dq, ddr, meas.dqa, g["kf"], g["kv"])
+        return force, tuple(e) + ddr
 
     def default_gains(self, omega, P0):
         one = jnp.ones(2)

@@ -14,7 +14,21 @@ transmit to the linkage (MODEL.md: :math:`m_i = m_{Li} + m_a`):
     = \big(a_x \pm (\tfrac{y}{C} a_y + \tfrac{a^2}{C^3}\dot y^2)\big).
 
 The *motor reference* holding that joint force is the joint position plus the static (and
-dynamic) deflection, :math:`q_{a,ref} = q + \Gamma_{t,d} / k_t`.
+dynamic) deflection, :math:`q_{a,ref} = q + \delta_r`. Because the joint also has its
+damper, the deflection that transmits :math:`\Gamma_{t,d}` is not :math:`\Gamma_{t,d} /
+k_t` (holding the actuator there would transmit :math:`\Gamma_{t,d} + (b_t/k_t)\,
+\dot\Gamma_{t,d}`, a lead of :math:`b_t/k_t` = 19.5 ms that moves the slow poles by tens
+of per cent however fast the joint loop) but the output of the first-order filter
+
+.. math::
+
+    k_t\,\delta_r + b_t\,\dot\delta_r = \Gamma_{t,d}
+    \quad (\text{at rest } \delta_r = \Gamma_{t,d}/k_t, \text{ the static deflection}),
+
+two controller states (:func:`deflection_rate`; ``b_t`` floored at ``1e-3 k_t``), with the
+velocity reference :math:`\dot q + \dot\delta_r`. With the actuator held on that reference
+the springs transmit :math:`\Gamma_{t,d}` exactly, so the slow loop is the rigid design's
+in the limit of a fast joint loop (the tests check the slow poles converge to it).
 
 Fast-loop rule (:func:`fast_rule`), from the nominal joint parameters only (no payload;
 the calibrated ``k_t``, ``b_t`` and the assumed ``m_a`` of the controller's model): with
@@ -24,16 +38,19 @@ the link held still, the actuator's own pair sits at :math:`\omega_f =`
 joint mode of the closed loop is the pair of
 :math:`s^2 + (2\zeta_f\omega_f + \Lambda_q^{-1} b_t)s + \omega_f^2 + \Lambda_q^{-1} k_t`
 (:math:`\Lambda_q` the joint-space inertia of the linkage), at least :math:`\omega_f`:
-a time-scale separation of about six from the slow loop at ``omega = 10``.
+a time-scale separation of about nine from the slow loop at ``omega = 10`` (at 2 omega_r the
+summed IAE of ``cascade`` over T1-T4 x dm {0, 0.816} was 2.4 times larger, 1.52e-3 against
+6.4e-4 m s, at the same ISV).
 """
 
 from __future__ import annotations
 
+import jax.numpy as jnp
 import numpy as np
 
 from ..model._kinematics import strut
 
-FAST_RATIO = 2.0  # omega_f = FAST_RATIO * omega_r
+FAST_RATIO = 3.0  # omega_f = FAST_RATIO * omega_r
 FAST_DAMPING = 0.7  # zeta_f
 
 
@@ -49,6 +66,12 @@ def joint_acceleration(L, meas, acc):
     C, iC, _ = strut(L.a2, y)
     v = y * iC * acc[1] + L.a2 * iC * iC * iC * dy * dy
     return acc[0] + v, acc[0] - v
+
+
+def deflection_rate(model, force, deflection):
+    """d delta_r / dt = (Gamma_t,d - k_t delta_r) / b_t (rows), b_t floored at 1e-3 k_t."""
+    bt = jnp.maximum(model.b_t, 1e-3 * model.k_t)
+    return tuple((f - model.k_t * d) / bt for f, d in zip(force, deflection))
 
 
 def spring_force(model, meas):
