@@ -352,3 +352,37 @@ def test_rollout_matches_reference_model(case):
     np.testing.assert_allclose(np.asarray(out.iae), want["iae"], rtol=1e-3, atol=1e-8)
     np.testing.assert_allclose(np.asarray(out.isv), want["isv"], rtol=1e-3)
     np.testing.assert_allclose(np.asarray(out.final_state), want["final"], rtol=1e-4, atol=1e-8)
+
+
+# --------------------------------------------------------------------------------------
+# the report's recommendation, on constructed rows
+# --------------------------------------------------------------------------------------
+def test_recommendation_picks_the_stable_controller_with_least_iae():
+    from biglide_jax.studies._elastic_study import recommendation, section_lines
+
+    def rows(c, iae, n_stable):
+        out = []
+        for k, t in enumerate(bj.PAPER_TRAJECTORIES):
+            for dm in (0.0, 0.816):
+                ok = dm == 0.0 or k < n_stable
+                v = iae / 8 if ok else float("inf")
+                out.append(dict(controller=c, trajectory=t, dm=dm, iae_x=v, iae_y=0.0, isv_1=1.0,
+                                isv_2=1.0 if ok else float("inf"), stable=ok,
+                                failure="" if ok else "low_singularity", t_end=2.0 if ok else 0.5))
+        return out
+
+    paper_e = rows("ctc", 0.001, 2) + rows("smc-bs", 0.5, 4)
+    paper_r = rows("smc-bs", 0.02, 4)
+    new_e = rows("composite", 0.0001, 1) + rows("cascade", 0.004, 4)
+    pick, table, target = recommendation(paper_e, paper_r, new_e)
+    assert pick == "cascade (both)"
+    assert table["ctc (link)"][2] == 6 and table["composite (both)"][2] == 5
+    assert target[0] == pytest.approx(0.02)
+    sec = dict(rows_e=new_e, rows_r=new_e, sens=[], cap={"elastic": {}, "rigid": {}},
+               cap_traj={"elastic": {}, "rigid": {}}, eig=[], figures=[])
+    lines, _ = section_lines(PARAMS, sec, paper_e, paper_r)
+    text = "\n".join(lines)
+    assert "## Beyond the paper: elastic-aware control" in text
+    assert "**Pick: `cascade`**" in text and "the target is met" in text
+    # nothing stable on all eight: no pick
+    assert recommendation(rows("ctc", 0.001, 2), paper_r, rows("cascade", 0.004, 3))[0] is None
