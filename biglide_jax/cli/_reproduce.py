@@ -11,7 +11,9 @@ def add_parser(sub, parents):
         "reproduce", parents=parents, help="the paper's comparison, with figures and a report",
         description="Run the paper's study (5 controllers x T1-T4 x dm in {0, 0.816}) on the elastic "
                     "and rigid plants, a damping/measurement sensitivity study and the payload "
-                    "capacity; write metrics.csv, figures and report.md.",
+                    "capacity; beyond the paper, the same for the elastic-aware laws composite and "
+                    "cascade (measurement both) and which controller to pick on this robot; write "
+                    "metrics.csv, figures and report.md.",
     )
     sp.add_argument("--out", default="results/reproduce", metavar="DIR", help="default results/reproduce")
     sp.add_argument("--capacity-iters", type=int, default=6, metavar="N",
@@ -35,6 +37,10 @@ def cmd_reproduce(args) -> int:
           f"{summary['figures']} figures and report.md in {summary['seconds']} s")
     print(f"stable runs: elastic {summary['stable_elastic']}/{summary['runs_per_plant']}, "
           f"rigid {summary['stable_rigid']}/{summary['runs_per_plant']}")
+    ea = summary.get("elastic_aware")
+    if ea:
+        print(f"beyond the paper: pick {ea['pick']}; elastic-aware stable runs: elastic "
+              f"{ea['stable_elastic']}, rigid {ea['stable_rigid']}")
     if args.json:
         print(json_line(summary))
     return 0

@@ -283,8 +283,11 @@ def reproduce(out_dir="results/reproduce", params: Params | None = None, *, prog
     elapsed = time.perf_counter() - t_start
     new_lines, (pick, table, target) = section_lines(params, sec, rows_e, rows_r)
     claims = _claims(rows_e, rows_r, series_e, series_r, cap) + [_pick_claim(pick, table, target)]
+    # a tuned elastic-aware law is compared with its own baseline, in the new section's rows
+    with_new = dict(rows={"elastic": rows_e + sec["rows_e"], "rigid": rows_r + sec["rows_r"]},
+                    cap={kind: {**cap[kind], **sec["cap"][kind]} for kind in cap})
     report = _report(params, rows_e, rows_r, sens_rows, cap, cap_traj, eig, claims, figures, elapsed,
-                     tuned=tuned, margins=margins, extra=new_lines)
+                     tuned=tuned, margins=margins, extra=new_lines, with_new=with_new)
     (out / "report.md").write_text(report)
     summary = dict(out=str(out), rollouts=n_runs, seconds=round(elapsed, 1),
                    stable_elastic=sum(r["stable"] for r in rows_e if r["controller"] in ctrls),
@@ -416,7 +419,7 @@ def _pick_claim(pick, table, target):
 
 
 def _report(params, rows_e, rows_r, sens_rows, cap, cap_traj, eig, claims, figures, elapsed,
-            tuned=None, margins=(), extra=()):
+            tuned=None, margins=(), extra=(), with_new=None):
     m_ref = modes(params)
     m_low = modes(params, PAPER_TRAJECTORIES["T1"][0])
     m_pay = modes(params, PAPER_TRAJECTORIES["T1"][0], float(params.dm_paper))
@@ -564,7 +567,8 @@ def _report(params, rows_e, rows_r, sens_rows, cap, cap_traj, eig, claims, figur
         "",
     ]
     if tuned and any(tuned.values()):
-        lines += _tuned_section({"elastic": rows_e, "rigid": rows_r}, cap, tuned)
+        w = with_new or dict(rows={"elastic": rows_e, "rigid": rows_r}, cap=cap)
+        lines += _tuned_section(w["rows"], w["cap"], tuned)
     lines += list(extra)
     lines += [
         "## Figures",
