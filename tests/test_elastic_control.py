@@ -320,11 +320,12 @@ MOVE = ((-0.02, 0.045), (0.02, 0.05), 0.2)
 ROLL_CASES = [  # controller, plant, friction, measurement, sample rate, quantum, dm
     ("composite", "elastic", "smooth", "both", None, 0.0, 0.2),
     ("cascade", "elastic", "exact", "both", 250.0, 2e-5, 0.4),
-    ("cascade", "rigid", None, "link", None, 0.0, 0.4),
+    pytest.param(("cascade", "rigid", None, "link", None, 0.0, 0.4), marks=pytest.mark.slow),
 ]
 
 
-@pytest.mark.parametrize("case", ROLL_CASES, ids=["-".join(str(v) for v in c[:5]) for c in ROLL_CASES])
+@pytest.mark.parametrize("case", ROLL_CASES, ids=["-".join(str(v) for v in getattr(c, "values", (c,))[0][:5])
+                                                  for c in ROLL_CASES])
 def test_rollout_matches_reference_model(case):
     name, kind, friction, measurement, rate, quantum, dm = case
     ctrl = bj.make_controller(name, PARAMS)

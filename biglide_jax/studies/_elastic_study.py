@@ -162,12 +162,13 @@ def section_lines(params, sec, paper_rows_e, paper_rows_r):
         "(`biglide simulate --controller composite|cascade --measure both`):",
         "",
         "- `composite`: singular-perturbation composite control (Spong 1987) on `ctc`: the rigid "
-        "law as the slow part, plus joint damping k_v (dq - dq_a) and a motor reference holding "
-        "the static and dynamic deflection, k_f (q + Gamma_t,d / k_t - q_a).",
+        "law as the slow part, plus joint damping k_v (dq + d' - dq_a) and a motor reference "
+        "holding the static and dynamic deflection, k_f (q + d - q_a), where k_t d + b_t d' = "
+        "Gamma_t,d, the force the springs must transmit (the rigid law less the actuators' share).",
         "- `cascade`: the paper's `smc-bs` on the link with payload-shaped integral action (an "
         "estimated payload the law adds to the platform's mass) gives the desired joint force "
-        "Gamma_t,d; a collocated motor loop around q + Gamma_t,d / k_t with the measured spring "
-        "force fed forward delivers it.",
+        "Gamma_t,d; a collocated motor loop around q + d (the same deflection reference) with "
+        "the measured spring force fed forward delivers it.",
         "",
         f"Design: the slow (link) poles by pole placement at omega = {DEFAULT_OMEGA:g} rad/s <= "
         f"omega_r / 2 (a triple pole per axis; for `cascade` the boundary layer's slope gamma/eps "
@@ -236,8 +237,10 @@ def section_lines(params, sec, paper_rows_e, paper_rows_r):
     lines += ["", "### Linearised closed-loop eigenvalues", "",
               f"The whole closed loop (elastic plant, `{MEASUREMENT}`, friction off, dm = 0) "
               "linearised at rest by automatic differentiation: the largest real part, the moduli "
-              "of the six slow eigenvalues (the design puts them at omega = 10 rad/s) and of the "
-              "four fast ones (the joint loop).", "",
+              "of the six slowest eigenvalues (the design puts the slow loop's at omega = 10 rad/s) "
+              "and of the six others (the deflection filter's pair at k_t / b_t = "
+              f"{float(params.k_t) / float(params.b_t):.0f} rad/s and the joint loop; where the "
+              "plant's damping differs from the nominal 0.3, its joint modes mix with them).", "",
               "| damping ratio | pose | controller | max real part (1/s) | slow |p| (rad/s) | fast |p| (rad/s) |",
               "|---|---|---|---|---|---|"]
     for r in sec["eig"]:
