@@ -16,10 +16,12 @@ rigid plant at its default gains (issue 13's target).
 
 from __future__ import annotations
 
+import jax.numpy as jnp
 import numpy as np
 
 from ..controllers import DEFAULT_OMEGA, ELASTIC_CONTROLLERS, FAST_DAMPING, FAST_RATIO, make_controller
 from ..io._plotting import capacity_figure, criteria_bars, response_figure
+from ..model._dynamics import operational_inertia
 from ..plants._modes import calibrate_damping
 from ..sim._batch import criteria_rows, run_batch
 from ..sim._closedloop import SolverConfig, linearised_eigenvalues
@@ -155,6 +157,9 @@ def section_lines(params, sec, paper_rows_e, paper_rows_r):
     names = list(ELASTIC_CONTROLLERS)
     pick, table, target = recommendation(paper_rows_e, paper_rows_r, sec["rows_e"])
     wf = FAST_RATIO * float(params.omega_r)
+    P1 = jnp.asarray(PAPER_TRAJECTORIES["T1"][0], dtype=float)
+    inertia_ratio = float(operational_inertia(params, P1, float(params.dm_paper))[1, 1]
+                          / operational_inertia(params, P1)[1, 1])
     lines = [
         "## Beyond the paper: elastic-aware control",
         "",
@@ -177,7 +182,14 @@ def section_lines(params, sec, paper_rows_e, paper_rows_r):
         f"omega_f = {FAST_RATIO:g} omega_r = {wf:.0f} rad/s, damping ratio {FAST_DAMPING:g}. "
         "Measurement `both` (motor and link encoders); without the motor encoders the laws "
         "run as their slow part (`ctc`, the adaptive `smc-bs`). The controllers use the "
-        "nominal model at damping ratio 0.3 in every run below.",
+        "nominal model at damping ratio 0.3 in every run below. `cascade`'s switching term is "
+        "small (gamma/eps is inside the pole bound): the payload is carried by its estimate, "
+        "which the equilibrium start finds equal to the true payload and which also corrects "
+        "the model's inertia. That is what `composite` (and `ctc`) lack: with the nominal "
+        f"platform mass the operational inertia in y at T1's start is {inertia_ratio:.1f} times "
+        "too small under the 0.816 kg payload, so the loop's gain in y is that much below "
+        "the design, and a plain integral of the error follows the gravity load, which grows as "
+        "C/y, only slowly.",
         "",
         "### Which controller to pick on this robot",
         "",
