@@ -387,3 +387,31 @@ def test_recommendation_picks_the_stable_controller_with_least_iae():
     assert "**Pick: `cascade`**" in text and "the target is met" in text
     # nothing stable on all eight: no pick
     assert recommendation(rows("ctc", 0.001, 2), paper_r, rows("cascade", 0.004, 3))[0] is None
+
+
+# --------------------------------------------------------------------------------------
+# the fixed-step batch driver runs the new laws as diffrax does
+# --------------------------------------------------------------------------------------
+@pytest.mark.parametrize("name", NEW)
+def test_batched_rollout_equals_vmapped_rollout(name):
+    """``bj.batched_rollout`` (batch-last rows, fixed Tsit5 steps) against ``jax.vmap`` of
+    ``bj.rollout`` with the same fixed-step solver, three gain sets, ``both`` and a payload."""
+    plant = bj.ElasticPlant(PARAMS, 0.3, measurement="both")
+    ctrl = bj.make_controller(name, PARAMS)
+    traj = bj.Quintic((-0.04, 0.025), (0.04, 0.03), move_time=0.3, horizon=0.4)
+    solver = bj.SolverConfig(solver="tsit5", dt=1e-3)
+    g0 = ctrl.default_gains(10.0, traj.start)
+    gains = bj.stack([g0.replace(**{k: getattr(g0, k) * s for k in ("kp", "kd", "k", "beta", "ka")
+                                    if k in g0.KEYS}) for s in (0.9, 1.0, 1.1)])
+    got = jax.tree.map(np.asarray, eqx.filter_jit(bj.batched_rollout)(plant, ctrl, gains, traj,
+                                                                       solver=solver))
+
+    def run(c, g_):
+        return jax.vmap(lambda g: bj.rollout(plant, c, g, traj, solver=solver))(g_)
+
+    want = jax.tree.map(np.asarray, eqx.filter_jit(run)(ctrl, gains))
+    assert np.all(want.failure == 0)
+    np.testing.assert_array_equal(got.failure, want.failure)
+    for key in ("iae", "isv", "final_state"):
+        a, b = getattr(got, key), getattr(want, key)
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9 * np.max(np.abs(b)), err_msg=key)
