@@ -415,3 +415,28 @@ def test_batched_rollout_equals_vmapped_rollout(name):
     for key in ("iae", "isv", "final_state"):
         a, b = getattr(got, key), getattr(want, key)
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9 * np.max(np.abs(b)), err_msg=key)
+
+
+# --------------------------------------------------------------------------------------
+# issue 13's target (slow: 24 rollouts, about 15 s alone)
+# --------------------------------------------------------------------------------------
+@pytest.mark.slow
+def test_cascade_meets_the_target():
+    """On the default elastic plant (damping ratio 0.3, ``both``) cascade is stable on
+    T1-T4 at dm = 0 and 0.816 kg with a summed IAE no larger than the paper's smc-bs on the
+    rigid plant at its default gains (measured: 6.43e-4 against 1.94e-2 m s)."""
+    from biglide_jax.sim import criteria_rows, run_batch
+
+    def total(kind, name, measurement):
+        ctrl = bj.make_controller(name, PARAMS)
+        members = [(t, dm) for t in bj.PAPER_TRAJECTORIES for dm in (0.0, float(PARAMS.dm_paper))]
+        trajs = [bj.paper_trajectory(t) for t, _ in members]
+        plants = [bj.make_plant(PARAMS, kind, dm, measurement=measurement) for _, dm in members]
+        rows = criteria_rows(run_batch(plants, ctrl, [ctrl.default_gains(10.0, tr.start) for tr in trajs],
+                                       trajs))
+        return all(r["stable"] for r in rows), sum(r["iae_x"] + r["iae_y"] for r in rows)
+
+    ok_ref, iae_ref = total("rigid", "smc-bs", "link")
+    ok, iae = total("elastic", "cascade", "both")
+    assert ok_ref and ok
+    assert iae <= iae_ref, (iae, iae_ref)
