@@ -440,3 +440,13 @@ def test_cascade_meets_the_target():
     ok, iae = total("elastic", "cascade", "both")
     assert ok_ref and ok
     assert iae <= iae_ref, (iae, iae_ref)
+
+
+def test_cascade_holds_the_payload_on_a_move_outside_t1_t4():
+    """Issue 13's check: ``biglide simulate --controller cascade --plant elastic --measure
+    both --dm 0.816`` on a move that is not T1-T4 (from near the low singularity to near
+    the high one) stays stable, as the design claims."""
+    r = bj.simulate("cascade", bj.Quintic((0.0, 0.02), (0.0, 0.065), 0.8, 2.0), plant="elastic",
+                    measurement="both", dm=0.816)
+    assert r.stable, r.failure
+    assert sum(r.criteria()[k] for k in ("iae_x", "iae_y")) < 1e-3
