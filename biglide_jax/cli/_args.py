@@ -14,7 +14,7 @@ import math
 import pathlib
 
 from .._errors import GainError
-from ..controllers import CONTROLLERS, SIGN_MODES, controller_class
+from ..controllers import CONTROLLERS, ELASTIC_CONTROLLERS, SIGN_MODES, controller_class
 from ..io._json import jsonable
 from ..io._plotting import FIGURE_FORMATS
 from ..model._params import load_params, paper_params
@@ -88,6 +88,10 @@ def json_line(obj) -> str:
 def add_controller_option(sp, names=tuple(CONTROLLERS), default: str | None = "smc-bs"):
     """``--controller NAME`` among ``names``; required when there is no default."""
     text = f"one of {', '.join(names)}" + (f" (default {default})" if default else "")
+    new = [n for n in names if n in ELASTIC_CONTROLLERS]
+    if new:
+        text += (f"; {', '.join(new)}: elastic-aware laws beyond the paper, with a joint loop that "
+                 "needs --measure both (without the motor encoders they run as their rigid slow part)")
     sp.add_argument("--controller", default=default, required=default is None, choices=list(names),
                     metavar="NAME", help=text)
 
