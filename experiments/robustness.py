@@ -33,7 +33,7 @@ def main(argv=None):
         params = params.replace(zeta_t=args.zeta, b_t=bj.calibrate_damping(params, args.zeta))
     out = pathlib.Path(args.out)
     rows = []
-    for c in bj.CONTROLLERS:
+    for c in bj.PAPER_CONTROLLERS:
         d = out / c
         res = bj.run_sweep(c, d, samples=args.samples, seed=args.seed, params=params,
                            config={"plant": args.plant})
@@ -50,8 +50,8 @@ def main(argv=None):
     fig = new_figure(figsize=(12, 4.5))
     axes = fig.subplots(1, 2)
     trajs = sorted(table["trajectory"].unique())
-    w = 0.8 / len(bj.CONTROLLERS)
-    for j, c in enumerate(bj.CONTROLLERS):
+    w = 0.8 / len(bj.PAPER_CONTROLLERS)
+    for j, c in enumerate(bj.PAPER_CONTROLLERS):
         sel = table[table["controller"] == c].set_index("trajectory").reindex(trajs)
         x = np.arange(len(trajs)) + (j - 2) * w
         axes[0].bar(x, sel["failure_rate"], w, color=COLORS[c], label=c)
