@@ -9,7 +9,9 @@ import jax
 if "JAX_ENABLE_X64" not in os.environ:
     jax.config.update("jax_enable_x64", True)
 
-from ._errors import BiglideError, ConfigError, GainError, ParameterError, WorkspaceError
+from ._errors import (
+    BiglideError, ClusterError, ConfigError, GainError, OutputError, ParameterError, WorkspaceError,
+)
 from .model._params import PARAM_INFO, PARAM_NAMES, Params, load_params, paper_params, params_from_mapping, validate
 from .model._kinematics import (
     check_pose, dgm, igm, jacobian, jacobian_inv, joint_force, joint_velocity,
@@ -19,7 +21,7 @@ from .model._dynamics import (
     forward_dynamics, inverse_dynamics, joint_inertia, mass_matrix, nonlinear_forces,
     operational_inertia,
 )
-from .plants import AbstractPlant, ElasticPlant, Measurement, RigidPlant, SensedPlant
+from .plants import MEASUREMENTS, AbstractPlant, ElasticPlant, Measurement, RigidPlant, SensedPlant
 from .plants._modes import (
     Modes, calibrate, calibrate_damping, calibrate_stiffness, elastic_mode_frequencies,
     lower_mode_damping_ratio, mode_map, modes,
@@ -29,7 +31,9 @@ from .trajectories import (
     paper_trajectory,
 )
 from .controllers import (
-    CONTROLLERS, CTC, DEFAULT_OMEGA, SIGN_MODES, SMC, AbstractController, CTCGains, Gains,
+    CONTROLLERS, CTC, DEFAULT_OMEGA, ELASTIC_CONTROLLERS, PAPER_CONTROLLERS, SIGN_MODES, SMC,
+    FAST_DAMPING, FAST_RATIO, AbstractController, Cascade, CascadeGains, Composite, CompositeGains,
+    CTCGains, Gains,
     PIDGains, PIDJoint, PIDOp, SMCBackstepping, SMCBSGains, SMCGains, check_omega,
     controller_class, make_controller, payload_demand, switching,
 )

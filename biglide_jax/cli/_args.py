@@ -14,7 +14,7 @@ import math
 import pathlib
 
 from .._errors import GainError
-from ..controllers import CONTROLLERS, SIGN_MODES, controller_class
+from ..controllers import CONTROLLERS, ELASTIC_CONTROLLERS, SIGN_MODES, controller_class
 from ..io._json import jsonable
 from ..io._plotting import FIGURE_FORMATS
 from ..model._params import load_params, paper_params
@@ -89,6 +89,10 @@ def json_line(obj) -> str:
 def add_controller_option(sp, names=tuple(CONTROLLERS), default: str | None = "smc-bs"):
     """``--controller NAME`` among ``names``; required when there is no default."""
     text = f"one of {', '.join(names)}" + (f" (default {default})" if default else "")
+    new = [n for n in names if n in ELASTIC_CONTROLLERS]
+    if new:
+        text += (f"; {', '.join(new)}: elastic-aware laws beyond the paper, with a joint loop that "
+                 "needs --measure both (without the motor encoders they run as their rigid slow part)")
     sp.add_argument("--controller", default=default, required=default is None, choices=list(names),
                     metavar="NAME", help=text)
 
@@ -107,7 +111,10 @@ def add_plant_options(sp, *, friction: bool = True):
                     help="elastic: actuators joined to the links by spring-dampers (default); "
                          "rigid: the nominal model carrying the payload")
     sp.add_argument("--measure", default="link", choices=list(MEASUREMENTS),
-                    help="what the controller sees: link side P (default) or motor encoders")
+                    help="what the controller sees on the elastic plant: link side P (default), "
+                         "motor encoders (P_hat = DGM(q_a)), or both read together (the link side "
+                         "as with link plus the motor encoders: what the elastic-aware laws "
+                         "composite and cascade need for their joint loop)")
     if friction:
         sp.add_argument("--friction", default="smooth", choices=list(FRICTIONS),
                         help="Stribeck friction variant on the elastic plant (default smooth)")
@@ -165,3 +172,42 @@ def add_format_option(sp):
     """``--format png|pdf|svg``: the format of the command's figures."""
     sp.add_argument("--format", dest="fig_format", choices=list(FIGURE_FORMATS),
                     help="figure format (default: the figure file's suffix, else png)")
+
+
+def positive_int(text: str) -> int:
+    """A whole number >= 1."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} must be at least 1")
+    return v
+
+
+def add_cluster_options(sp, unit: str = "chunk"):
+    """``--scheduler ADDRESS`` or ``--workers N`` (one of them): run the ``unit``s on Dask."""
+    group = sp.add_argument_group(
+        "Dask cluster (optional; needs `pip install 'biglide-jax[dask]'`)",
+        f"Without these options the command runs in this process. With one of them each {unit} "
+        "is a task that a Dask worker computes; this process writes the results, identical byte "
+        "for byte to an in-process run. A worker that dies has its task rerun elsewhere. "
+        "See README.md, 'Scaling out'.")
+    both = group.add_mutually_exclusive_group()
+    both.add_argument("--scheduler", metavar="ADDRESS",
+                      help="connect to a running Dask scheduler, e.g. tcp://10.0.0.5:8786, started "
+                           "with `dask scheduler`, its workers with `dask worker ADDRESS --nworkers 1 "
+                           "--nthreads 1` (one per machine or GPU)")
+    both.add_argument("--workers", type=positive_int, metavar="N",
+                      help="start a local cluster of N worker processes (one thread each) for this "
+                           "run, and stop it at the end")
+
+
+class ExamplesFormatter(argparse.HelpFormatter):
+    """argparse's formatter, except that a text with line breaks (a list of examples) is
+    printed as written instead of refilled into one paragraph."""
+
+    def _fill_text(self, text, width, indent):
+        if "\n" in text:
+            return "\n".join(indent + line for line in text.splitlines())
+        return super()._fill_text(text, width, indent)

@@ -1,0 +1,50 @@
+"""Criteria and time series of named controllers x trajectories x payloads on one plant:
+the runs that ``biglide reproduce`` and its sections are made of."""
+
+from __future__ import annotations
+
+from ..controllers import DEFAULT_OMEGA, design_measurement, make_controller
+from ..model._params import Params
+from ..plants._modes import calibrate_damping
+from ..sim._batch import criteria_rows, stack
+from ..sim._closedloop import SolverConfig
+from ..sim._engine import run_members
+from ..trajectories._trajectories import paper_trajectory
+from ._simulate import make_plant
+
+N_SAVE = 201  # samples of each plotted time series
+
+
+def with_zeta(params: Params, zeta: float) -> Params:
+    """``params`` at joint damping ratio ``zeta`` (``b_t`` recalibrated; the same object
+    when it is already there)."""
+    if abs(zeta - float(params.zeta_t)) < 1e-15:
+        return params
+    return params.replace(zeta_t=zeta, b_t=calibrate_damping(params, zeta))
+
+
+def study(params, kind, controllers, trajectories, dms, *, measurement=None, gains=None,
+          omega=DEFAULT_OMEGA, progress=None, solver=SolverConfig(), n_save=N_SAVE, engine="fast",
+          model=None):
+    """Criteria rows and time series (``n_save`` samples each; none with 0) for controllers
+    x trajectories x dms on the plant ``kind`` with ``params``, the controllers on the
+    nominal ``model`` (default: ``params``), ``measurement`` None meaning each
+    controller's design measurement (``design_measurement``); on ``engine`` (the adaptive
+    path when series are asked for: :func:`~biglide_jax.sim.run_members`)."""
+    model = params if model is None else model
+    rows, series = [], {}
+    for name in controllers:
+        ctrl = make_controller(name, model)
+        members = [(t, dm) for t in trajectories for dm in dms]
+        trajs = [paper_trajectory(t) for t, _ in members]
+        meas = design_measurement(name) if measurement is None else measurement
+        plants = [make_plant(params, kind, dm, measurement=meas) for _, dm in members]
+        g = [gains[name] if gains else ctrl.default_gains(omega, tr.start) for tr in trajs]
+        out = run_members(stack(plants), ctrl, stack(g), stack(trajs), n_save=n_save,
+                          progress=progress, solver=solver, engine=engine)
+        for i, ((t, dm), row) in enumerate(zip(members, criteria_rows(out))):
+            rows.append(dict(controller=name, trajectory=t, dm=dm, **row))
+            if n_save > 0:
+                series[(name, t, dm)] = dict(ts=out["ts"][i], P=out["P"][i], P_ref=out["P_ref"][i],
+                                             force=out["force"][i], failure=row["failure"])
+    return rows, series
