@@ -442,6 +442,7 @@ def test_cascade_meets_the_target():
     assert iae <= iae_ref, (iae, iae_ref)
 
 
+@pytest.mark.slow  # 25 s
 def test_cascade_holds_the_payload_on_a_move_outside_t1_t4():
     """Issue 13's check: ``biglide simulate --controller cascade --plant elastic --measure
     both --dm 0.816`` on a move that is not T1-T4 (from near the low singularity to near

@@ -95,6 +95,7 @@ def test_exact_sign_runs_on_the_adaptive_path():
         np.testing.assert_array_equal(out[k], ref[k])
 
 
+@pytest.mark.slow  # the location itself is in the default run: tests/test_failure_time.py
 def test_failure_time_located_through_the_engine():
     # the case of tests/test_failure_time.py: the crossing at 0.34348 s (SciPy, MuJoCo)
     p06 = PARAMS.replace(zeta_t=0.6, b_t=bj.calibrate_damping(PARAMS, 0.6))

@@ -173,6 +173,7 @@ def test_failing_member_is_flagged_like_rollout():
         np.testing.assert_allclose(getattr(got, key)[1], getattr(want, key)[1], rtol=1e-4, err_msg=key)
 
 
+@pytest.mark.slow  # 22 s
 def test_partial_last_step_and_max_steps():
     plant = bj.RigidPlant(PARAMS, 0.1)
     ctrl = bj.make_controller("smc-bs", PARAMS)
@@ -274,7 +275,8 @@ def _adjoint_problem(kind):
     return J, V
 
 
-@pytest.mark.parametrize("kind", ["elastic", pytest.param("elastic-order", marks=pytest.mark.slow),
+@pytest.mark.parametrize("kind", [pytest.param("elastic", marks=pytest.mark.slow),
+                                  pytest.param("elastic-order", marks=pytest.mark.slow),
                                   pytest.param("rigid-path", marks=pytest.mark.slow)])
 def test_adjoints_agree(kind):
     """"store" and "checkpoint" are the same derivative of the discrete scheme; the
@@ -310,6 +312,7 @@ def test_adjoints_agree(kind):
         J(V, "backwards")
 
 
+@pytest.mark.slow  # 42 s; the continuous adjoint is checked against diffrax by default
 def test_continuous_adjoint_jacobian_and_transpose_paths_agree(monkeypatch):
     """The two implementations of the continuous adjoint (explicit df/dZ for small batches,
     transposes of the field above ``_JACOBIAN_MAX_BATCH``) compute the same scheme: equal
@@ -357,6 +360,7 @@ def test_float32_runs_and_stays_close():
     np.testing.assert_allclose(r32.iae[:, 0], r64.iae[:, 0], rtol=2e-2)
 
 
+@pytest.mark.slow  # the engine's padding is checked by default (tests/test_engine.py)
 def test_batch_runner_pads_and_reuses_chunks():
     plant = bj.ElasticPlant(P06, 0.0)
     ctrl = bj.make_controller("smc-bs", PARAMS)

@@ -355,7 +355,9 @@ def test_reproduce_adds_tuned_controllers(tmp_path):
     assert set(series) == {("smc-bs-tuned", t, dm) for t in trajs for dm in dms}
     tu.write_gain_table(tmp_path / "gains.csv", {"tuned": gains})
     table = bj.parse_gain_table(bj.read_gain_table(tmp_path / "gains.csv"), "smc-bs")
-    ev = bj.evaluate("smc-bs", table, trajectories=trajs, dms=dms, params=p, plant="rigid")
+    # the adaptive path, as the plotted (time-series) runs of reproduce
+    ev = bj.evaluate("smc-bs", table, trajectories=trajs, dms=dms, params=p, plant="rigid",
+                     engine="adaptive")
     by = {(r["trajectory"], r["dm"]): r for r in ev.to_dict("records")}
     for r in rows:
         np.testing.assert_allclose(r["iae_x"], by[(r["trajectory"], r["dm"])]["iae_x"], rtol=1e-9)

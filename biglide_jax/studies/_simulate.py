@@ -18,7 +18,7 @@ from ..controllers import DEFAULT_OMEGA, check_omega, make_controller
 from ..model._kinematics import check_pose
 from ..model._params import Params, paper_params
 from ..plants import FRICTIONS, MEASUREMENTS, PLANTS, check_payload, make_plant
-from ..sim._batch import run_batch, stack
+from ..sim._batch import stack
 from ..sim._engine import engine_labels, run_members
 from ..sim._closedloop import FAILURE_TEXT, STARTS, SolverConfig, failure_reason
 from ..trajectories._trajectories import AbstractTrajectory, Quintic, check_reference, paper_trajectory
@@ -98,7 +98,8 @@ def simulate(controller: str = "smc-bs", trajectory: str | AbstractTrajectory = 
 
     The criteria and failure come from ``engine`` (:func:`~biglide_jax.sim.run_members`:
     the fast engine verifies its fixed step against the accuracy contract, or falls back
-    to the adaptive path); the time series (``n_save`` > 0) from the adaptive path.
+    to the adaptive path); with time series (``n_save`` > 0) both come from one run on the
+    adaptive path.
 
     >>> r = simulate("ctc", "T2", plant="rigid", dm=0.3)
     >>> r.stable, r.criteria()["iae_y"]  # doctest: +SKIP
@@ -115,14 +116,13 @@ def simulate(controller: str = "smc-bs", trajectory: str | AbstractTrajectory = 
     g = make_gains(ctrl, traj.start, omega=omega, overrides=gains, allow_fast=allow_fast)
     # Through the batched engine, so a single run equals the same member of any batch
     # (biglide eval) to the last bit; see run_members.
+    # With time series asked for, one run on the adaptive path gives them and the criteria.
     r = run_members(stack([pl]), ctrl, stack([g]), stack([traj]), engine=engine, start=start,
-                    sample_rate=sample_rate, solver=solver)
+                    sample_rate=sample_rate, solver=solver, n_save=n_save)
     code = int(r["failure"][0])
     series = {}
     if n_save > 0:
-        s = run_batch([pl], ctrl, [g], [traj], start=start, sample_rate=sample_rate, solver=solver,
-                      n_save=n_save)
-        series = {k: s[k][0] for k in ("ts", "P", "P_ref", "force")}
+        series = {k: r[k][0] for k in ("ts", "P", "P_ref", "force")}
     return SimResult(controller=controller, iae=r["iae"][0], isv=r["isv"][0],
                      stable=code == 0, failure=failure_reason(code), t_end=float(r["t_end"][0]),
                      gains=g.as_dict(), poles=ctrl.poles(g, traj.start),
