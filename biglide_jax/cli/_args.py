@@ -144,14 +144,14 @@ def add_solver_options(sp):
     sp.add_argument("--dt", type=number, help="fixed step (s) instead of adaptive steps")
 
 
-def add_engine_options(sp):
+def add_engine_options(sp, default: str = "fast"):
     """``--engine``, ``--engine-dt``: the fast engine (fixed steps checked per member) or
     the adaptive path."""
-    sp.add_argument("--engine", default="fast", choices=list(ENGINES),
+    sp.add_argument("--engine", default=default, choices=list(ENGINES),
                     help="fast: fixed Runge-Kutta steps, each run checked by step doubling against "
                          "the accuracy contract (criteria within 1e-3) and re-run at half the step, "
-                         "then on the adaptive path, when it misses it (default); adaptive: every "
-                         "run on the adaptive path")
+                         "then on the adaptive path, when it misses it; adaptive: every run on the "
+                         f"adaptive path (default {default})")
     sp.add_argument("--engine-dt", type=number, default=Engine.dt, metavar="S",
                     help=f"the fast engine's base step (default {Engine.dt:g} s)")
 

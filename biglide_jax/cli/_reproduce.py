@@ -25,7 +25,9 @@ def add_parser(sub, parents):
                     help="add tuned controllers to the comparison (as NAME-tuned): a directory "
                          "written by `biglide tune`, or a directory of them (e.g. results/tune); "
                          "for each plant the tunes made on that plant are preferred")
-    add_engine_options(sp)
+    # adaptive by default: on the fast engine the elastic-aware section's runs were measured
+    # slower than on the adaptive path (the compilations of each step size), see README
+    add_engine_options(sp, default="adaptive")
     add_format_option(sp)
     add_progress_option(sp)
     add_json_option(sp, "last stdout line: a JSON summary")

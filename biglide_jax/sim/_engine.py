@@ -51,11 +51,10 @@ import dataclasses
 import equinox as eqx
 import jax
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from .._errors import ConfigError
 from ._batch import LANES, METRIC_KEYS, run_stacked
-from ._runner import sharded_integrate
+from ._fixedstep import integrate, start_states
 from ._solver import SOLVERS, SolverConfig
 
 __all__ = ["ADAPTIVE", "ENGINES", "FAST", "AccuracyContract", "Engine", "as_engine", "engine_labels",
@@ -133,28 +132,35 @@ def as_engine(engine) -> Engine:
     raise ConfigError(f"engine {engine!r}: give 'fast', 'adaptive' or an Engine")
 
 
+def _integrate_members(plant, controller, gains, traj, *, start, solver):
+    """Start states and fixed-step integration of stacked members on one device."""
+    axes = (0, 0, 0)
+    x0, c0, flag0 = start_states(plant, controller, gains, traj, axes, start)
+    return integrate(plant, controller, gains, traj, x0, c0, flag0, solver, None)
+
+
 # The controller is an argument (its arrays traced, the rest static), so that every
 # controller of one structure shares the compiled program of a step size: the capacity
-# search and reproduce call the engine many times.
-_sharded = eqx.filter_jit(sharded_integrate)
+# search and reproduce call the engine many times. One single-device program per call,
+# dispatched to each device in turn (asynchronously, so the devices work together), as
+# the adaptive path does: a program partitioned over the devices (``shard_map``) hung
+# XLA's CPU runtime in some of the commands' runs.
+_integrate_jit = eqx.filter_jit(_integrate_members)
 
 
 def _fixed_pass(args, controller, start, method, h, lanes, progress=None):
     """Members ``args = (plants, gains, trajectories)`` (stacked, NumPy) at fixed step ``h``,
     in calls of ``lanes`` members per device, the last padded with copies of its first."""
     devices = jax.local_devices()
-    mesh = Mesh(np.array(devices), ("batch",))
-    shared = NamedSharding(mesh, PartitionSpec())
     solver = SolverConfig(solver=method, dt=h)
+    local_ctrl = {d: jax.device_put(controller, d) for d in devices}
     n = int(jax.tree.leaves(args[0])[0].shape[0])
-    size = lanes * len(devices)
     outs = []
-    for lo in range(0, n, size):
-        hi = min(lo + size, n)
-        idx = np.concatenate([np.arange(lo, hi), np.full(size - (hi - lo), lo)])
-        p, g, t = (jax.device_put(_take(a, idx), shared) for a in args)
-        outs.append((hi - lo, _sharded(p, controller, g, t, axes=(0, 0, 0), start=start,
-                                       solver=solver, dtype=None, mesh=mesh)))
+    for k, a in enumerate(range(0, n, lanes)):
+        b, dev = min(a + lanes, n), devices[k % len(devices)]
+        idx = np.concatenate([np.arange(a, b), np.full(lanes - (b - a), a)])
+        p, g, t = (jax.device_put(_take(x, idx), dev) for x in args)
+        outs.append((b - a, _integrate_jit(p, local_ctrl[dev], g, t, start=start, solver=solver)))
     parts = {k: [] for k in METRIC_KEYS}
     for m, o in outs:
         for k in METRIC_KEYS:

@@ -160,7 +160,7 @@ def _tuned_study(params, kind, tuned: dict, trajs, dms, *, progress=None):
 
 def reproduce(out_dir="results/reproduce", params: Params | None = None, *, progress: bool = True,
               capacity_iters: int = 6, tuned=None, fig_format: str = "png",
-              engine="fast") -> pd.DataFrame:
+              engine="adaptive") -> pd.DataFrame:
     """Run the whole study and write its files into ``out_dir``.
 
     Returns the runs of the comparison on both plants as a DataFrame (``plant``,
