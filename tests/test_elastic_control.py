@@ -31,6 +31,7 @@ import pytest
 import biglide_jax as bj
 import reference_model as rm
 from biglide_jax.sim._closedloop import ClosedLoop
+from test_poles import matched  # the eigenvalue matcher the paper laws' pole tests use
 
 PARAMS = bj.paper_params()
 PD = PARAMS.as_dict()
@@ -185,15 +186,6 @@ def design_gains(name, ctrl, share=0.4):
     return base.replace(k=jnp.asarray(K), beta=jnp.asarray((1 - share) * be),
                         gamma=jnp.asarray(share * be * EPS), eps=jnp.full(2, EPS),
                         ka=jnp.asarray(c0 / K))
-
-
-def matched(got, want, rtol, atol=0.0):
-    got, want = list(np.asarray(got, complex)), list(np.asarray(want, complex).ravel())
-    assert len(got) == len(want), (got, want)
-    for w in sorted(want, key=lambda v: (-abs(v), v.imag)):
-        j = int(np.argmin([abs(g - w) for g in got]))
-        assert abs(got[j] - w) <= rtol * abs(w) + atol, (w, got)
-        got.pop(j)
 
 
 def _loop_field(plant, ctrl, gains, P0, z):

@@ -148,17 +148,18 @@ def _integrate_members(plant, controller, gains, traj, *, start, solver):
 _integrate_jit = eqx.filter_jit(_integrate_members)
 
 
-def _fixed_pass(args, controller, start, method, h, lanes, progress=None):
-    """Members ``args = (plants, gains, trajectories)`` (stacked, NumPy) at fixed step ``h``,
-    in calls of ``lanes`` members per device, the last padded with copies of its first."""
+def _fixed_pass(args, members, controller, start, method, h, lanes, progress=None):
+    """The ``members`` (indices) of ``args = (plants, gains, trajectories)`` (stacked,
+    NumPy) at fixed step ``h``, in calls of ``lanes`` members per device, the last padded
+    with copies of its first."""
     devices = jax.local_devices()
     solver = SolverConfig(solver=method, dt=h)
     local_ctrl = {d: jax.device_put(controller, d) for d in devices}
-    n = int(jax.tree.leaves(args[0])[0].shape[0])
+    n = len(members)
     outs = []
     for k, a in enumerate(range(0, n, lanes)):
         b, dev = min(a + lanes, n), devices[k % len(devices)]
-        idx = np.concatenate([np.arange(a, b), np.full(lanes - (b - a), a)])
+        idx = np.concatenate([members[a:b], np.full(lanes - (b - a), members[a])])
         p, g, t = (jax.device_put(_take(x, idx), dev) for x in args)
         outs.append((b - a, _integrate_jit(p, local_ctrl[dev], g, t, start=start, solver=solver)))
     parts = {k: [] for k in METRIC_KEYS}
@@ -220,13 +221,12 @@ def run_members(plants, controller, gains, trajectories, *, engine="fast",
         out["error"] = np.full(n, np.nan)
         return out
 
-    args = (plants, gains, trajectories)
     n = int(jax.tree.leaves(plants)[0].shape[0])
     if n == 0:
         raise ConfigError("run_members needs at least one member")
-    args = tuple(jax.tree.map(np.asarray, a) for a in args)
-    run = lambda h, idx, bar=None: _fixed_pass(tuple(_take(a, idx) for a in args), controller,
-                                               start, eng.method, h, eng.lanes, bar)
+    args = tuple(jax.tree.map(np.asarray, a) for a in (plants, gains, trajectories))
+    run = lambda h, members, bar=None: _fixed_pass(args, members, controller, start, eng.method,
+                                                   h, eng.lanes, bar)
     every = np.arange(n)
     coarse = run(2.0 * eng.dt, every)
     fine = run(eng.dt, every, progress)
