@@ -7,7 +7,10 @@ same arrays as :func:`~biglide_jax.sim.run_stacked`, the adaptive diffrax path, 
 **accuracy contract checked per member**:
 
 1. **Step doubling.** Every member is integrated with the base step :math:`h` and with
-   :math:`2h`. For an explicit Runge-Kutta method of order :math:`p \ge 1` in its
+   :math:`2h` (equal steps over the horizon :math:`T`: :math:`2h = T / n` with
+   :math:`n = \lceil T / 2\,dt \rceil`, so :math:`h \le dt`; every step size runs in
+   the same compiled program, :func:`~biglide_jax.sim._fixedstep.integrate_uniform`,
+   from start states solved once per member). For an explicit Runge-Kutta method of order :math:`p \ge 1` in its
    asymptotic range, :math:`C_h - C = O(h^p)`, so the difference
    :math:`|C_h - C_{2h}| \approx (2^p - 1)\,|C_h - C|` bounds the error of the finer
    result with a margin of :math:`2^p - 1` (31 for Tsit5). The member's result at
@@ -54,7 +57,7 @@ import numpy as np
 
 from .._errors import ConfigError
 from ._batch import LANES, METRIC_KEYS, run_stacked
-from ._fixedstep import integrate, start_states
+from ._fixedstep import integrate_uniform, start_states
 from ._solver import SOLVERS, SolverConfig
 
 __all__ = ["ADAPTIVE", "ENGINES", "FAST", "AccuracyContract", "Engine", "as_engine", "engine_labels",
@@ -132,43 +135,70 @@ def as_engine(engine) -> Engine:
     raise ConfigError(f"engine {engine!r}: give 'fast', 'adaptive' or an Engine")
 
 
-def _integrate_members(plant, controller, gains, traj, *, start, solver):
-    """Start states and fixed-step integration of stacked members on one device."""
-    axes = (0, 0, 0)
-    x0, c0, flag0 = start_states(plant, controller, gains, traj, axes, start)
-    return integrate(plant, controller, gains, traj, x0, c0, flag0, solver, None)
+def _start_members(plant, controller, gains, traj, *, start):
+    """The start states of stacked members on one device (one program per controller
+    structure, shared by every pass of the step doubling)."""
+    return start_states(plant, controller, gains, traj, (0, 0, 0), start)
 
 
 # The controller is an argument (its arrays traced, the rest static), so that every
-# controller of one structure shares the compiled program of a step size: the capacity
-# search and reproduce call the engine many times. One single-device program per call,
-# dispatched to each device in turn (asynchronously, so the devices work together), as
-# the adaptive path does: a program partitioned over the devices (``shard_map``) hung
-# XLA's CPU runtime in some of the commands' runs.
-_integrate_jit = eqx.filter_jit(_integrate_members)
+# controller of one structure shares the compiled programs: the capacity search and
+# reproduce call the engine many times. The number of steps is traced too, so that one
+# program serves every step size of the doubling and the refinements. One single-device
+# program per call, dispatched to each device in turn (asynchronously, so the devices
+# work together), as the adaptive path does: a program partitioned over the devices
+# (``shard_map``) hung XLA's CPU runtime in some of the commands' runs.
+_start_jit = eqx.filter_jit(_start_members)
+_pass_jit = eqx.filter_jit(integrate_uniform)
 
 
-def _fixed_pass(args, members, controller, start, method, h, lanes, progress=None):
-    """The ``members`` (indices) of ``args = (plants, gains, trajectories)`` (stacked,
-    NumPy) at fixed step ``h``, in calls of ``lanes`` members per device, the last padded
-    with copies of its first."""
+def _chunks(n, lanes):
+    """Calls of ``lanes`` members: ``(first, end, device)``, the devices taken in turn."""
     devices = jax.local_devices()
-    solver = SolverConfig(solver=method, dt=h)
-    local_ctrl = {d: jax.device_put(controller, d) for d in devices}
-    n = len(members)
+    return [(a, min(a + lanes, n), devices[k % len(devices)])
+            for k, a in enumerate(range(0, n, lanes))]
+
+
+def _padded(members, a, b, lanes):
+    """Indices ``members[a:b]`` padded to ``lanes`` with copies of the first."""
+    return np.concatenate([members[a:b], np.full(lanes - (b - a), members[a])])
+
+
+def _gather(outs, keys):
+    return {k: np.concatenate([np.asarray(o[k] if isinstance(o, dict) else getattr(o, k))[:m]
+                               for m, o in outs]) for k in keys}
+
+
+def _start_pass(args, controller, start, lanes):
+    """Every member's start state ``(x0, c0, flag0)`` as NumPy arrays."""
+    n = int(jax.tree.leaves(args[0])[0].shape[0])
+    members = np.arange(n)
     outs = []
-    for k, a in enumerate(range(0, n, lanes)):
-        b, dev = min(a + lanes, n), devices[k % len(devices)]
-        idx = np.concatenate([members[a:b], np.full(lanes - (b - a), members[a])])
+    for a, b, dev in _chunks(n, lanes):
+        idx = _padded(members, a, b, lanes)
         p, g, t = (jax.device_put(_take(x, idx), dev) for x in args)
-        outs.append((b - a, _integrate_jit(p, local_ctrl[dev], g, t, start=start, solver=solver)))
-    parts = {k: [] for k in METRIC_KEYS}
-    for m, o in outs:
-        for k in METRIC_KEYS:
-            parts[k].append(np.asarray(getattr(o, k))[:m])
-        if progress is not None:
-            progress.update(m)
-    return {k: np.concatenate(v) for k, v in parts.items()}
+        x0, c0, f0 = _start_jit(p, jax.device_put(controller, dev), g, t, start=start)
+        outs.append((b - a, dict(x0=x0, c0=c0, f0=f0)))
+    got = _gather(outs, ("x0", "c0", "f0"))
+    return got["x0"], got["c0"], got["f0"]
+
+
+def _fixed_pass(args, starts, members, controller, method, n_steps, lanes, progress=None):
+    """The ``members`` (indices) of ``args = (plants, gains, trajectories)`` (stacked,
+    NumPy) from their ``starts``, in ``n_steps`` equal steps over the horizon, in calls of
+    ``lanes`` members per device, the last padded with copies of its first."""
+    local_ctrl = {}
+    outs = []
+    for a, b, dev in _chunks(len(members), lanes):
+        idx = _padded(members, a, b, lanes)
+        p, g, t = (jax.device_put(_take(x, idx), dev) for x in args)
+        x0, c0, f0 = (jax.device_put(v[idx], dev) for v in starts)
+        ctrl = local_ctrl.setdefault(dev, jax.device_put(controller, dev))
+        outs.append((b - a, _pass_jit(p, ctrl, g, t, x0, c0, f0, method, np.int32(n_steps))))
+    got = _gather(outs, METRIC_KEYS)
+    if progress is not None:
+        progress.update(len(members))
+    return got
 
 
 def engine_labels(engine, levels) -> list[str]:
@@ -225,11 +255,16 @@ def run_members(plants, controller, gains, trajectories, *, engine="fast",
     if n == 0:
         raise ConfigError("run_members needs at least one member")
     args = tuple(jax.tree.map(np.asarray, a) for a in (plants, gains, trajectories))
-    run = lambda h, members, bar=None: _fixed_pass(args, members, controller, start, eng.method,
-                                                   h, eng.lanes, bar)
+    horizon = float(trajectories.horizon)
+    starts = _start_pass(args, controller, start, eng.lanes)
+    # Level k runs n_coarse 2^(k+1) equal steps (at most dt at level 0); level -1, the
+    # coarse side of the first check, n_coarse.
+    n_coarse = max(1, int(np.ceil(horizon / (2.0 * eng.dt) - 1e-9)))
+    run = lambda level, members, bar=None: _fixed_pass(
+        args, starts, members, controller, eng.method, n_coarse * 2 ** (level + 1), eng.lanes, bar)
     every = np.arange(n)
-    coarse = run(2.0 * eng.dt, every)
-    fine = run(eng.dt, every, progress)
+    coarse = run(-1, every)
+    fine = run(0, every, progress)
     out = {k: np.array(fine[k]) for k in METRIC_KEYS}
     ok, err = _check(fine, coarse, eng.contract)
     out["engine"] = np.where(ok, 0, -1).astype(np.int32)
@@ -238,12 +273,10 @@ def run_members(plants, controller, gains, trajectories, *, engine="fast",
     # Members not yet verified, and their last result (the coarse side of the next check).
     pending = np.flatnonzero(~ok)
     last = {k: v[pending] for k, v in fine.items()}
-    h = eng.dt
     for level in range(1, eng.refinements + 1):
         if pending.size == 0:
             break
-        h = h / 2.0
-        finer = run(h, pending)
+        finer = run(level, pending)
         ok, err = _check(finer, last, eng.contract)
         for k in METRIC_KEYS:
             out[k][pending[ok]] = finer[k][ok]

@@ -37,10 +37,10 @@ from .._rows import rows, stack_rows
 from ._adjoint import ADJOINTS, scan_steps
 from ._closedloop import ClosedLoop, Rollout, initial_state, rollout
 from ._crossing import bisect_crossing, hermite, step_back
-from ._solver import SolverConfig
+from ._solver import SolverConfig, explicit_tableau
 
-__all__ = ["ADJOINTS", "batch_size", "batched_rollout", "integrate", "normalise_axes",
-           "start_states"]
+__all__ = ["ADJOINTS", "batch_size", "batched_rollout", "integrate", "integrate_uniform",
+           "normalise_axes", "start_states"]
 
 
 def _rk_step(f, a, b, c, need, t, h, Z):
@@ -158,84 +158,132 @@ def _step_segments(T, dt, n, n_run):
     return [(0, 1, dt), (1, 1, 2.0 * h_u - dt), (2, n_run - 2, h_u)]
 
 
+class _Loop:
+    """The pieces of a batch's fixed-step integration, shared by both loops below: the
+    batch-last start state ``Z0``, the prepared constants ``coef``, the field on the
+    packed state, the failure check and one step ``advance`` of the tableau."""
+
+    def __init__(self, plant, controller, gains, trajectory, x0, c0, tableau, dtype):
+        B = x0.shape[0]
+        self.plant, self.x0 = plant, x0
+        self.n_x, self.n_c = n_x, n_c = x0.shape[-1], c0.shape[-1]
+        self.ftype = ftype = jnp.dtype(dtype) if dtype is not None else x0.dtype
+        # Built row by row (not as a transpose, whose column-major layout XLA would carry
+        # into the loop): the batch must be the minor axis of the loop state.
+        zero = jnp.zeros((B,), ftype)
+        self.Z0 = jnp.stack([x0[:, i].astype(ftype) for i in range(n_x)]
+                            + [c0[:, i].astype(ftype) for i in range(n_c)] + [zero] * 4)
+        loop = ClosedLoop(plant, controller, gains, trajectory)
+        # The field and the failure check take the constants explicitly (``coef``), so
+        # that the continuous adjoint can differentiate the field with respect to them.
+        self.coef = jax.tree.map(
+            lambda v: v.astype(ftype) if jnp.issubdtype(jnp.result_type(v), jnp.floating) else v,
+            loop.prepare())
+        self.loop, self.tableau = loop, tableau
+
+    def field(self, coef, t, Z):
+        z = rows(Z)
+        n_x, n_c = self.n_x, self.n_c
+        dx, dc, dcost = self.loop.field(coef, t, z[:n_x], z[n_x:n_x + n_c])
+        return stack_rows(dx + dc + dcost).astype(Z.dtype)
+
+    def flags_of(self, coef, Z):
+        return self.plant.flags(coef["plant"], rows(Z)[:self.n_x])
+
+    def advance(self, coef, carry, t, h):
+        Z, flags, t_end = carry
+        a, b, c, need = self.tableau
+        Z1 = _rk_step(lambda t_, Z_: self.field(coef, t_, Z_), a, b, c, need, t, h, Z)
+        alive = flags == 0
+        Z = jnp.where(alive[None, :], Z1, Z)
+        new = jnp.where(alive, self.flags_of(coef, Z1), flags)
+        t_end = jnp.where(alive & (new != 0), t + h, t_end)
+        return Z, new, t_end
+
+    def start(self, t_stop):
+        B = self.Z0.shape[1]
+        return self.Z0, jnp.zeros((B,), jnp.int32), jnp.full((B,), t_stop, self.ftype)
+
+    def finish(self, carry, h_end, flag0, solver_flag):
+        """The rollout from the loop's final carry: failure times located at the crossing
+        of the limit, not at the end of the step (of size ``h_end``) that crossed it."""
+        ZT, flags, t_end = carry
+        coef, n_x, n_c = self.coef, self.n_x, self.n_c
+        crossed = (flags != 0) & ((flags & FLAG_NONFINITE) == 0)
+
+        def relocate(ZT, t_end):
+            return _locate_crossings(lambda t_, Z_: self.field(coef, t_, Z_),
+                                     lambda Z_: self.plant.margin(coef["plant"], rows(Z_)[:n_x]),
+                                     self.tableau, ZT, t_end, h_end, crossed)
+
+        ZT, t_end = jax.lax.cond(jnp.any(crossed), relocate, lambda Z_, t_: (Z_, t_), ZT, t_end)
+        x0 = self.x0
+        xT = jnp.stack([ZT[i] for i in range(n_x)], axis=-1).astype(x0.dtype)
+        cost = jnp.stack([ZT[n_x + n_c + i] for i in range(4)], axis=-1).astype(x0.dtype)
+        flags = (flag0 | flags | self.flags_of(coef, ZT)
+                 | jnp.where(flags == 0, solver_flag, 0).astype(jnp.int32))
+        return Rollout(iae=cost[:, :2], isv=cost[:, 2:], failure=flags.astype(jnp.int32),
+                       t_end=t_end.astype(x0.dtype), state0=x0, final_state=xT)
+
+
 def integrate(plant, controller, gains, trajectory, x0, c0, flag0, solver, dtype,
               adjoint="checkpoint"):
-    """The fixed-step integration of a batch from its initial states (batch-last inside)."""
-    B = x0.shape[0]
+    """The fixed-step integration of a batch from its initial states (batch-last inside),
+    on diffrax's ``ConstantStepSize`` grid of ``solver.dt`` (:func:`_step_segments`), each
+    segment one ``lax.scan`` that reverse-mode AD runs back by ``adjoint``."""
     T = float(trajectory.horizon)
     dt = float(solver.dt)
     n = max(1, int(np.ceil(T / dt - 1e-9)))
     n_run = min(n, int(solver.max_steps))
     t_stop = T if n_run == n else (dt if n_run == 1 else n_run * (T / n))
+    lp = _Loop(plant, controller, gains, trajectory, x0, c0, solver.tableau(), dtype)
+    coef, ftype = lp.coef, lp.ftype
 
-    n_x, n_c = x0.shape[-1], c0.shape[-1]
-    ftype = jnp.dtype(dtype) if dtype is not None else x0.dtype
-    # Built row by row (not as a transpose, whose column-major layout XLA would carry into
-    # the loop): the batch must be the minor axis of the loop state.
-    zero = jnp.zeros((B,), ftype)
-    Z0 = jnp.stack([x0[:, i].astype(ftype) for i in range(n_x)]
-                   + [c0[:, i].astype(ftype) for i in range(n_c)] + [zero] * 4)
-
-    def cast(tree):
-        return jax.tree.map(lambda v: v.astype(ftype) if jnp.issubdtype(jnp.result_type(v), jnp.floating)
-                            else v, tree)
-
-    loop = ClosedLoop(plant, controller, gains, trajectory)
-    # The field and the failure check take the constants explicitly (``coef``), so that
-    # the continuous adjoint can differentiate the field with respect to them.
-    coef = cast(loop.prepare())
-
-    def field(coef, t, Z):
-        z = rows(Z)
-        dx, dc, dcost = loop.field(coef, t, z[:n_x], z[n_x:n_x + n_c])
-        return stack_rows(dx + dc + dcost).astype(Z.dtype)
-
-    def flags_of(coef, Z):
-        return plant.flags(coef["plant"], rows(Z)[:n_x])
-
-    a, b, c, need = solver.tableau()
-
-    def advance(coef, carry, t, h):
-        Z, flags, t_end = carry
-        Z1 = _rk_step(lambda t_, Z_: field(coef, t_, Z_), a, b, c, need, t, h, Z)
-        alive = flags == 0
-        Z = jnp.where(alive[None, :], Z1, Z)
-        new = jnp.where(alive, flags_of(coef, Z1), flags)
-        t_end = jnp.where(alive & (new != 0), t + h, t_end)
-        return Z, new, t_end
-
-    carry = (Z0, jnp.zeros((B,), jnp.int32), jnp.full((B,), t_stop, ftype))
+    carry = lp.start(t_stop)
     for first, count, h in _step_segments(T, dt, n, n_run):
         count = min(count, n_run - first)
         if count <= 0:
             continue
         if first == 1:  # the odd second step starts at dt
-            carry = advance(coef, carry, jnp.asarray(dt, ftype), h)
+            carry = lp.advance(coef, carry, jnp.asarray(dt, ftype), h)
         elif count == 1 and first == 0:
-            carry = advance(coef, carry, jnp.asarray(0.0, ftype), h)
+            carry = lp.advance(coef, carry, jnp.asarray(0.0, ftype), h)
         else:
-            carry = scan_steps(advance, field, h, first, count, coef, carry, ftype, adjoint)
-    ZT, flags, t_end = carry
-    # Failure times at the crossing of the limit, not at the end of the step that crossed.
+            carry = scan_steps(lp.advance, lp.field, h, first, count, coef, carry, ftype, adjoint)
     # the size of the step that ended at t_end: the segment whose span holds t_end
     spans, end = [], 0.0
     for first, count, h in _step_segments(T, dt, n, n_run):
         end += h * max(0, min(count, n_run - first))
         spans.append((end, h))
+    t_end = carry[2]
     h_end = jnp.full_like(t_end, spans[-1][1])
     for end, h in reversed(spans[:-1]):
         h_end = jnp.where(t_end <= end * (1.0 + 1e-12), h, h_end)
-    crossed = (flags != 0) & ((flags & FLAG_NONFINITE) == 0)
+    return lp.finish(carry, h_end, flag0, FLAG_SOLVER if n_run < n else 0)
 
-    def relocate(ZT, t_end):
-        return _locate_crossings(lambda t_, Z_: field(coef, t_, Z_),
-                                 lambda Z_: plant.margin(coef["plant"], rows(Z_)[:n_x]),
-                                 (a, b, c, need), ZT, t_end, h_end, crossed)
 
-    ZT, t_end = jax.lax.cond(jnp.any(crossed), relocate, lambda Z_, t_: (Z_, t_), ZT, t_end)
-    xT = jnp.stack([ZT[i] for i in range(n_x)], axis=-1).astype(x0.dtype)
-    cost = jnp.stack([ZT[n_x + n_c + i] for i in range(4)], axis=-1).astype(x0.dtype)
-    solver_flag = FLAG_SOLVER if n_run < n else 0
-    flags = flag0 | flags | flags_of(coef, ZT) | jnp.where(flags == 0, solver_flag, 0).astype(jnp.int32)
-    return Rollout(iae=cost[:, :2], isv=cost[:, 2:], failure=flags.astype(jnp.int32),
-                   t_end=t_end.astype(x0.dtype), state0=x0, final_state=xT)
+def integrate_uniform(plant, controller, gains, trajectory, x0, c0, flag0, method, n_steps,
+                      dtype=None):
+    """``n_steps`` equal steps of ``T / n_steps`` over the horizon ``T`` with the explicit
+    Runge-Kutta ``method`` (a name of :data:`SOLVERS`): the forward-only
+    loop of the engine (:mod:`._engine`), not differentiable in reverse mode.
+
+    ``n_steps`` may be traced (the loop is a ``while_loop`` with the step size a runtime
+    value), so one compiled program serves every step size of a controller structure:
+    the engine's step doubling and refinements run four step sizes, each of which would
+    otherwise be a compilation of its own. A traced step size costs nothing measurable
+    here (an A/B of this loop against the scan with the step as a constant, 256 members:
+    74.7 against 85.4 ms); what once cost 3x was a step chosen per step by ``where``
+    (BENCHMARKS.md, row 9).
+    """
+    lp = _Loop(plant, controller, gains, trajectory, x0, c0, explicit_tableau(method),
+               dtype)
+    T = float(trajectory.horizon)
+    n_steps = jnp.asarray(n_steps, jnp.int32)
+    h = (jnp.asarray(T, lp.ftype) / n_steps.astype(lp.ftype))
+
+    def body(k, carry):
+        return lp.advance(lp.coef, carry, k.astype(lp.ftype) * h, h)
+
+    carry = jax.lax.fori_loop(0, n_steps, body, lp.start(T))
+    return lp.finish(carry, jnp.full_like(carry[2], h), flag0, 0)

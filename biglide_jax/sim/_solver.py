@@ -91,20 +91,28 @@ class SolverConfig(eqx.Module):
         return diffrax.RecursiveCheckpointAdjoint()
 
     def tableau(self):
-        """The solver's Butcher tableau as Python floats ``(a, b, c, needed stages)``.
+        """The solver's Butcher tableau as Python floats (:func:`explicit_tableau`)."""
+        return explicit_tableau(self.solver)
 
-        Python floats are weakly typed: they keep a float32 state float32. Only the
-        stages the solution (or a needed later stage) uses are marked needed: the 7th
-        (FSAL, error-estimate) stage of Tsit5, for example, is not needed with fixed steps.
-        """
-        tab = self.make_solver().tableau
-        a = [[float(v) for v in np.asarray(row)] for row in tab.a_lower]
-        b = [float(v) for v in np.asarray(tab.b_sol)]
-        c = [0.0] + [float(v) for v in np.asarray(tab.c)]
-        need = [b[i] != 0.0 for i in range(len(b))]
-        for i in range(len(b) - 1, 0, -1):
-            if need[i]:
-                for j in range(i):
-                    if a[i - 1][j] != 0.0:
-                        need[j] = True
-        return a, b, c, need
+
+def explicit_tableau(method: str):
+    """The Butcher tableau of the explicit Runge-Kutta ``method`` (a name of
+    :data:`SOLVERS`) as Python floats ``(a, b, c, needed stages)``.
+
+    Python floats are weakly typed: they keep a float32 state float32. Only the stages
+    the solution (or a needed later stage) uses are marked needed: the 7th (FSAL,
+    error-estimate) stage of Tsit5, for example, is not needed with fixed steps.
+    """
+    if method not in SOLVERS:
+        raise ConfigError(f"unknown solver {method!r}; allowed: {', '.join(SOLVERS)}")
+    tab = SOLVERS[method]().tableau
+    a = [[float(v) for v in np.asarray(row)] for row in tab.a_lower]
+    b = [float(v) for v in np.asarray(tab.b_sol)]
+    c = [0.0] + [float(v) for v in np.asarray(tab.c)]
+    need = [b[i] != 0.0 for i in range(len(b))]
+    for i in range(len(b) - 1, 0, -1):
+        if need[i]:
+            for j in range(i):
+                if a[i - 1][j] != 0.0:
+                    need[j] = True
+    return a, b, c, need
