@@ -39,10 +39,12 @@ def batch_size(tree) -> int:
 @eqx.filter_jit
 def vmapped_rollout(plants, controller, gains, trajectories, *, start="equilibrium",
                     sample_rate=None, solver=SolverConfig(), n_save=0) -> Rollout:
-    """``rollout`` vmapped over stacked ``plants``, ``gains`` and ``trajectories``."""
+    """``rollout`` vmapped over stacked ``plants``, ``gains`` and ``trajectories``, the
+    state carried as rows (``layout="rows"``: at batch 1024, 726 rollouts/s against 442
+    with arrays, BENCHMARKS.md)."""
     def one(plant, g, traj):
         return rollout(plant, controller, g, traj, start=start, sample_rate=sample_rate,
-                       solver=solver, n_save=n_save)
+                       solver=solver, n_save=n_save, layout="rows")
 
     return jax.vmap(one)(plants, gains, trajectories)
 

@@ -53,6 +53,7 @@ __all__ = [
 ]
 
 STARTS = ("equilibrium", "rest")
+LAYOUTS = ("arrays", "rows")
 
 
 def criteria_rates(P_ref, P, force):
@@ -123,18 +124,52 @@ class ClosedLoop(eqx.Module):
         return self.plant.field(k["plant"], x, F), criteria_rates(ref.P, self.plant.pose(k["plant"], x), F)
 
     def vector_field(self, t, y, k=None):
-        """diffrax's term: ``y = (x, c, cost)`` arrays, ``k`` the prepared constants
-        (computed here when not given)."""
+        """The field on one member's arrays ``y = (x, c, cost)``, ``k`` the prepared
+        constants (computed here when not given)."""
         k = self.prepare() if k is None else k
         x, c, _ = y
         dx, dc, dcost = self.field(k, t, rows(x), rows(c))
         return stack_rows(dx), (stack_rows(dc) if dc else c), stack_rows(dcost)
 
+    def row_vector_field(self, t, y, k):
+        """diffrax's term: ``y = (x, c, cost)``, each a tuple of rows (see
+        :func:`_row_state`), ``k`` the prepared constants."""
+        x, c, cost = y
+        dx, dc, dcost = self.field(k, t, x, c if isinstance(c, tuple) else ())
+        return _like(dx, x), _like(dc, c), _like(dcost, cost)
+
     def held_vector_field(self, t, y, args):
-        """diffrax's term of a sample interval: ``y = (x, cost)``, ``args = (k, force)``."""
+        """diffrax's term of a sample interval: ``y = (x, cost)`` (arrays or rows),
+        ``args = (k, force)``."""
         k, F = args
-        dx, dcost = self.held_field(k, t, rows(y[0]), F)
+        dx, dcost = self.held_field(k, t, _as_rows(y[0]), F)
+        if isinstance(y[0], tuple):
+            return _like(dx, y[0]), _like(dcost, y[1])
         return stack_rows(dx), stack_rows(dcost)
+
+
+def _row_state(*arrays):
+    """One member's state arrays as tuples of rows: diffrax's state in this driver.
+
+    Under ``jax.vmap`` every row is then one contiguous ``(B,)`` array, as the field
+    computes it. With ``(n,)`` arrays the batch would be the major axis, ``(B, n)``, and
+    every field evaluation would split its state into strided columns and interleave its
+    derivative back (the concatenate and transpose kernels took 40 % of a vmapped solve's
+    time, XLA's profiler, batch 256)."""
+    return tuple(rows(a) if a.shape[0] else a for a in arrays)
+
+
+def _as_rows(part):
+    """A state part as rows, whichever form diffrax carries it in."""
+    return part if isinstance(part, tuple) else rows(part)
+
+
+def _like(rs, ref):
+    """Rows ``rs`` (any broadcastable shapes) with the shape and dtype of the rows ``ref``
+    (an empty state, a ``(0,)`` array, stays itself)."""
+    if not isinstance(ref, tuple):
+        return ref
+    return tuple(jnp.broadcast_to(jnp.asarray(r, v.dtype), v.shape) for r, v in zip(rs, ref))
 
 
 def equilibrium_state(plant, controller, gains, P0, *, max_steps: int = 100):
@@ -200,7 +235,7 @@ def _plant_constants(args):
 
 def _event(plant):
     def margin(t, y, args, **kwargs):
-        return plant.margin(_plant_constants(args), rows(y[0]))
+        return plant.margin(_plant_constants(args), _as_rows(y[0]))
 
     return diffrax.Event(margin, direction=False)
 
@@ -244,18 +279,19 @@ def _finish(plant, term, sol, args, t_floor, sub=None):
     y1 = jax.tree.map(lambda leaf: leaf[-1], ys)
     t1 = ts[-1]
     k = _plant_constants(args)
-    fired = jnp.asarray(sol.event_mask) & (plant.flags(k, rows(y1[0])) != 0)
+    fired = jnp.asarray(sol.event_mask) & (plant.flags(k, _as_rows(y1[0])) != 0)
 
     def back():
         y, t, found = _locate_back(lambda t_, y_: term.vf(t_, y_, args),
-                                   lambda y_: plant.margin(k, rows(y_[0])),
+                                   lambda y_: plant.margin(k, _as_rows(y_[0])),
                                    t1, y1, t_floor)
         ok = fired & found
         return jax.tree.map(lambda a, b: jnp.where(ok, b, a), y1, y), jnp.where(ok, t, t1)
 
     y, t = jax.lax.cond(eqxi.unvmap_any(fired), back, lambda: (y1, t1))
-    at_limit = jnp.where(fired, plant.nearest_limit(k, rows(y[0])), 0).astype(jnp.int32)
-    return y, t, plant.flags(k, rows(y[0])) | at_limit | _solver_flag(sol.result)
+    at_limit = jnp.where(fired, plant.nearest_limit(k, _as_rows(y[0])), 0).astype(jnp.int32)
+    flags = plant.flags(k, _as_rows(y[0])) | at_limit | _solver_flag(sol.result)
+    return tuple(stack_rows(part) if isinstance(part, tuple) else part for part in y), t, flags
 
 
 def _solve(term, y0, t0, t1, args, cfg: SolverConfig, event, saveat):
@@ -274,29 +310,40 @@ def _solver_flag(result):
 
 def rollout(plant: AbstractPlant, controller: AbstractController, gains, trajectory: AbstractTrajectory,
             *, start: str = "equilibrium", sample_rate: float | None = None,
-            solver: SolverConfig = SolverConfig(), n_save: int = 0) -> Rollout:
+            solver: SolverConfig = SolverConfig(), n_save: int = 0,
+            layout: str = "arrays") -> Rollout:
     """Simulate one closed loop over ``[0, trajectory.horizon]`` (pure: jit, vmap and grad it).
 
     ``n_save`` > 0 also records ``n_save`` evenly spaced samples of the true pose, the
     reference and the forces (continuous mode; in sampled mode the sample instants).
+    ``layout`` is how diffrax carries the state: ``"arrays"`` (one array per part, the
+    fastest for one rollout) or ``"rows"`` (every component its own leaf, the fastest
+    under ``jax.vmap``: :func:`_row_state`; :func:`~biglide_jax.vmapped_rollout` uses it).
+    The results agree to rounding (the error norm sums in another order).
     """
+    if layout not in LAYOUTS:
+        raise ConfigError(f"unknown state layout {layout!r}; allowed: {', '.join(LAYOUTS)}")
     loop = ClosedLoop(plant, controller, gains, trajectory)
     x0, c0, flag0 = initial_state(plant, controller, gains, trajectory.start, start)
     T = trajectory.horizon
     if sample_rate is None:
-        return _continuous(loop, x0, c0, flag0, T, solver, n_save)
-    return _sampled(loop, x0, c0, flag0, T, float(sample_rate), solver, n_save)
+        return _continuous(loop, x0, c0, flag0, T, solver, n_save, layout)
+    return _sampled(loop, x0, c0, flag0, T, float(sample_rate), solver, n_save, layout)
 
 
-def _continuous(loop, x0, c0, flag0, T, cfg, n_save):
-    term = diffrax.ODETerm(loop.vector_field)
+def _continuous(loop, x0, c0, flag0, T, cfg, n_save, layout):
+    if layout == "rows":
+        term = diffrax.ODETerm(loop.row_vector_field)
+        y0 = _row_state(x0, c0, jnp.zeros(4, x0.dtype))
+    else:
+        term = diffrax.ODETerm(loop.vector_field)
+        y0 = (x0, c0, jnp.zeros(4, x0.dtype))
     k = loop.prepare()
-    y0 = (x0, c0, jnp.zeros(4))
     if n_save > 0:
         def save_fn(t, y, k):
-            ref, F, _ = loop.outputs(k, t, rows(y[0]), rows(y[1]))
-            return (stack_rows(loop.plant.pose(k["plant"], rows(y[0]))), stack_rows(ref.P),
-                    stack_rows(F), y)
+            ref, F, _ = loop.outputs(k, t, _as_rows(y[0]), _as_rows(y[1]))
+            return (stack_rows(loop.plant.pose(k["plant"], _as_rows(y[0]))), stack_rows(ref.P),
+                    stack_rows(F), None)
 
         saveat = diffrax.SaveAt(subs=[diffrax.SubSaveAt(t1=True),
                                       diffrax.SubSaveAt(ts=jnp.linspace(0.0, T, n_save), fn=save_fn)])
@@ -314,7 +361,7 @@ def _continuous(loop, x0, c0, flag0, T, cfg, n_save):
                    final_state=xT, **extra)
 
 
-def _sampled(loop, x0, c0, flag0, T, rate, cfg, n_save):
+def _sampled(loop, x0, c0, flag0, T, rate, cfg, n_save, layout):
     n = int(round(T * rate))
     if n < 1:
         raise ConfigError(f"sample rate {rate} Hz gives no sample over the horizon {T} s")
@@ -327,7 +374,8 @@ def _sampled(loop, x0, c0, flag0, T, rate, cfg, n_save):
         x, c, cost, flags, t_end = carry
         t0 = i * h
         ref, F, dc = loop.outputs(k, t0, rows(x), rows(c))
-        sol = _solve(term, (x, cost), t0, t0 + h, (k, F), cfg, event, diffrax.SaveAt(t1=True))
+        y = _row_state(x, cost) if layout == "rows" else (x, cost)
+        sol = _solve(term, y, t0, t0 + h, (k, F), cfg, event, diffrax.SaveAt(t1=True))
         (x1, cost1), t1, new = _finish(loop.plant, term, sol, (k, F), t0)
         alive = flags == 0
         keep = lambda a, b: jnp.where(alive, a, b)

@@ -131,7 +131,7 @@ def batched_rollout(plant, controller, gains, trajectory, *, in_axes=(None, 0, N
         raise ConfigError(f"unknown adjoint {adjoint!r}; allowed: {', '.join(ADJOINTS)}")
     if solver.dt is None:
         def one(pl, g, tr):
-            return rollout(pl, controller, g, tr, start=start, solver=solver)
+            return rollout(pl, controller, g, tr, start=start, solver=solver, layout="rows")
 
         return jax.vmap(one, in_axes=axes)(plant, gains, trajectory)
     batch_size((plant, gains, trajectory), axes)  # refuses an unbatched call
