@@ -335,6 +335,47 @@ def test_vmapped_adaptive_gradients_equal_unbatched(name, mode):
 
 
 # --------------------------------------------------------------------------------------
+# 3b. The two state layouts of the adaptive path agree
+# --------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("case", ["pid-joint-elastic-sampled-series", "ctc-rigid-failing"])
+def test_row_layout_equals_array_layout(case):
+    """``vmapped_rollout`` carries the state as rows, one ``rollout`` as arrays: the same
+    solve, the error norm summed in another order. Criteria, failure bits and times and
+    the saved series agree to far below the solver's tolerance, for a controller with a
+    state (PID's integrators) under sampled control with series, and for a failing member
+    (its crossing located) next to stable ones."""
+    if case.startswith("pid"):
+        plant, name, dm = _elastic_zeta06(0.2), "pid-joint", 0.2
+        kw = dict(sample_rate=500.0, n_save=26)
+        omegas = (8.0, 10.0)
+    else:
+        plant, name, dm = bj.RigidPlant(PARAMS, 0.3), "ctc", 0.3
+        kw = dict(start="rest")
+        omegas = (10.0, 30.0)  # from rest with the payload: 10 rad/s falls, 30 holds
+    ctrl = bj.make_controller(name, PARAMS)
+    traj = SHORT_T1
+    gains = bj.stack([ctrl.default_gains(w, traj.start) for w in omegas])
+    n = len(omegas)
+    plants, trajs = bj.stack([plant] * n), bj.stack([traj] * n)
+    rows_ = _np(bj.vmapped_rollout(plants, ctrl, gains, trajs, **kw))
+    for i in range(n):
+        g = jax.tree.map(lambda x: x[i], gains)
+        one = _np(ROLLOUT(plant, ctrl, g, traj, **kw))
+        assert rows_.failure[i] == one.failure
+        np.testing.assert_allclose(rows_.t_end[i], one.t_end, rtol=0, atol=1e-9)
+        for k in ("iae", "isv"):
+            np.testing.assert_allclose(getattr(rows_, k)[i], getattr(one, k), rtol=1e-7, atol=1e-14)
+        if "n_save" in kw:
+            fin = np.isfinite(one.P)
+            np.testing.assert_allclose(rows_.P[i][fin], one.P[fin], rtol=0, atol=1e-10)
+            np.testing.assert_allclose(rows_.force[i][fin], one.force[fin], rtol=1e-7, atol=1e-9)
+    if case.startswith("ctc"):
+        assert rows_.failure[0] != 0 and rows_.failure[1] == 0  # a real mix
+
+
+# --------------------------------------------------------------------------------------
 # 4. A diverging batch member does not touch the others
 # --------------------------------------------------------------------------------------
 

@@ -96,12 +96,12 @@ def test_batch_last_field_equals_member_field(case, traj):
         np.testing.assert_array_less(np.abs(got - want) / scale, 1e-12, err_msg=f"t={t}")
 
 
-def _vmap_rollout(plant, ctrl, gains, traj, axes, solver, start="equilibrium"):
+def _vmap_rollout(plant, ctrl, gains, traj, axes, solver, start="equilibrium", layout="arrays"):
     # The controller is an argument, as in batched_rollout, not a closed-over constant:
     # XLA would fold its model's constants and round them differently.
     def run(c, pl_, g_, tr_):
         def one(pl, g, tr):
-            return bj.rollout(pl, c, g, tr, solver=solver, start=start)
+            return bj.rollout(pl, c, g, tr, solver=solver, start=start, layout=layout)
 
         return jax.vmap(one, in_axes=axes)(pl_, g_, tr_)
 
@@ -210,8 +210,13 @@ def test_adaptive_solver_falls_back_to_vmap():
     gains = _gain_set(ctrl, SHORT, 2)
     cfg = bj.SolverConfig()
     got = eqx.filter_jit(bj.batched_rollout)(plant, ctrl, gains, SHORT, solver=cfg)
-    want = _vmap_rollout(plant, ctrl, gains, SHORT, (None, 0, None), cfg)
+    # the fallback carries the state as rows (as vmapped_rollout does): the same program
+    want = _vmap_rollout(plant, ctrl, gains, SHORT, (None, 0, None), cfg, layout="rows")
     _assert_same(got, want, rtol=1e-12)
+    # and the array layout agrees to the solver's tolerance (the error norm sums in
+    # another order, so the accepted steps may differ)
+    arrays = _vmap_rollout(plant, ctrl, gains, SHORT, (None, 0, None), cfg)
+    _assert_same(got, arrays, rtol=1e-6, t_atol=1e-9)
 
 
 def test_gradients_equal_diffrax_rollout_gradients():
