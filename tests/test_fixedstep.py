@@ -210,13 +210,9 @@ def test_adaptive_solver_falls_back_to_vmap():
     gains = _gain_set(ctrl, SHORT, 2)
     cfg = bj.SolverConfig()
     got = eqx.filter_jit(bj.batched_rollout)(plant, ctrl, gains, SHORT, solver=cfg)
-    # the fallback carries the state as rows (as vmapped_rollout does): the same program
-    want = _vmap_rollout(plant, ctrl, gains, SHORT, (None, 0, None), cfg, layout="rows")
+    # two members: the state as arrays, as vmapped_rollout carries it below 128 members
+    want = _vmap_rollout(plant, ctrl, gains, SHORT, (None, 0, None), cfg)
     _assert_same(got, want, rtol=1e-12)
-    # and the array layout agrees to the solver's tolerance (the error norm sums in
-    # another order, so the accepted steps may differ)
-    arrays = _vmap_rollout(plant, ctrl, gains, SHORT, (None, 0, None), cfg)
-    _assert_same(got, arrays, rtol=1e-6, t_atol=1e-9)
 
 
 def test_gradients_equal_diffrax_rollout_gradients():

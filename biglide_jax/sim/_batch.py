@@ -24,6 +24,11 @@ from jax.sharding import Mesh
 from ._closedloop import Rollout, SolverConfig, failure_reason, rollout
 
 METRIC_KEYS = ("iae", "isv", "failure", "t_end")
+# Members from which vmapped_rollout carries the state as rows. At 64 members the two
+# layouts ran alike (rows 478-858/s, arrays 448-482/s: noisy), and a row-state program
+# takes about 1.2 s longer to trace and compile (7.2-7.7 s against 6.0-6.2 s), so the
+# 64-member calls of run_stacked keep arrays; from 256 on rows are 1.6x faster.
+ROW_LAYOUT_MIN = 128
 SERIES_KEYS = ("ts", "P", "P_ref", "force")
 
 
@@ -39,12 +44,17 @@ def batch_size(tree) -> int:
 @eqx.filter_jit
 def vmapped_rollout(plants, controller, gains, trajectories, *, start="equilibrium",
                     sample_rate=None, solver=SolverConfig(), n_save=0) -> Rollout:
-    """``rollout`` vmapped over stacked ``plants``, ``gains`` and ``trajectories``, the
-    state carried as rows (``layout="rows"``: at batch 1024, 726 rollouts/s against 442
-    with arrays, BENCHMARKS.md)."""
+    """``rollout`` vmapped over stacked ``plants``, ``gains`` and ``trajectories``.
+
+    From :data:`ROW_LAYOUT_MIN` (128) members on, the state is carried as rows
+    (``layout="rows"``; at batch 1024, 726 rollouts/s against 442 with arrays), below
+    that as arrays (at batch 1, 173-183/s against 59-94 as rows; alike at 64;
+    BENCHMARKS.md, row 46)."""
+    layout = "rows" if batch_size(plants) >= ROW_LAYOUT_MIN else "arrays"
+
     def one(plant, g, traj):
         return rollout(plant, controller, g, traj, start=start, sample_rate=sample_rate,
-                       solver=solver, n_save=n_save, layout="rows")
+                       solver=solver, n_save=n_save, layout=layout)
 
     return jax.vmap(one)(plants, gains, trajectories)
 
