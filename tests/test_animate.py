@@ -42,6 +42,7 @@ def test_animate_from_a_saved_series(tmp_path, capsys):
         assert im.n_frames == 3 and im.size == (640, 400)
 
 
+@pytest.mark.slow  # the GIF tests run the same frames by default; this adds the ffmpeg writer
 def test_animate_mp4(tmp_path):
     iio = pytest.importorskip("imageio_ffmpeg")
     res = bj.simulate("ctc", "T2", plant="rigid", n_save=101)

@@ -259,7 +259,9 @@ def _params_with_default(names_default, *extra):
 
 # One model-based and one sliding-mode law by default (the default run stays under 10
 # minutes on 2 cores); the PID laws and smc in the slow variants.
-@pytest.mark.parametrize("name", _params_with_default({"ctc": None, "smc-bs": None}))
+# smc-bs by default (the sliding-mode law, and the implicit derivative of its sag-offset
+# equilibrium); ctc joins the rest in the slow run (the default run stays under 10 minutes)
+@pytest.mark.parametrize("name", _params_with_default({"smc-bs": None}))
 def test_gradients_match_finite_differences(name):
     """Single rollout, fixed step: jacrev and jacfwd of [IAE, ISV] vs central FD, every gain.
 

@@ -125,7 +125,9 @@ def _gain_set(ctrl, traj, n):
                      for s in scale])
 
 
-@pytest.mark.parametrize("cname", ["smc-bs", "ctc", "pid-joint"])
+# ctc in the slow run: its field is the model-based one of pid-op and smc-bs, and the
+# fixed-step driver runs it in test_engine.py (the default run stays under 10 minutes)
+@pytest.mark.parametrize("cname", ["smc-bs", pytest.param("ctc", marks=pytest.mark.slow), "pid-joint"])
 def test_batched_rollout_equals_vmapped_rollout(cname):
     plant = bj.ElasticPlant(P06, 0.0)
     ctrl = bj.make_controller(cname, PARAMS)
