@@ -29,6 +29,11 @@ METRIC_KEYS = ("iae", "isv", "failure", "t_end")
 # takes about 1.2 s longer to trace and compile (7.2-7.7 s against 6.0-6.2 s), so the
 # 64-member calls of run_stacked keep arrays; from 256 on rows are 1.6x faster.
 ROW_LAYOUT_MIN = 128
+
+
+def vmap_layout(n: int) -> str:
+    """The state layout of ``n`` vmapped rollouts (:data:`ROW_LAYOUT_MIN`)."""
+    return "rows" if n >= ROW_LAYOUT_MIN else "arrays"
 SERIES_KEYS = ("ts", "P", "P_ref", "force")
 
 
@@ -50,7 +55,7 @@ def vmapped_rollout(plants, controller, gains, trajectories, *, start="equilibri
     (``layout="rows"``; at batch 1024, 726 rollouts/s against 442 with arrays), below
     that as arrays (at batch 1, 173-183/s against 59-94 as rows; alike at 64;
     BENCHMARKS.md, row 46)."""
-    layout = "rows" if batch_size(plants) >= ROW_LAYOUT_MIN else "arrays"
+    layout = vmap_layout(batch_size(plants))
 
     def one(plant, g, traj):
         return rollout(plant, controller, g, traj, start=start, sample_rate=sample_rate,

@@ -3,7 +3,7 @@ r"""The engine under every command: fixed steps where they are verified, adaptiv
 :func:`run_members` runs stacked members (plants x gains x trajectories) and returns the
 same arrays as :func:`~biglide_jax.sim.run_stacked`, the adaptive diffrax path, with
 ``engine="fast"`` (the default) reaching them by the fixed-step batch driver
-(:func:`~biglide_jax.sim._fixedstep.integrate`, batch-last, on every device) under an
+(:func:`~biglide_jax.sim._fixedstep.integrate_uniform`, batch-last, on every device) under an
 **accuracy contract checked per member**:
 
 1. **Step doubling.** Every member is integrated with the base step :math:`h` and with
@@ -164,38 +164,34 @@ def _padded(members, a, b, lanes):
     return np.concatenate([members[a:b], np.full(lanes - (b - a), members[a])])
 
 
-def _gather(outs, keys):
-    return {k: np.concatenate([np.asarray(o[k] if isinstance(o, dict) else getattr(o, k))[:m]
-                               for m, o in outs]) for k in keys}
+def _per_device(program, arrays, members, controller, lanes):
+    """``program(controller, *arrays of the call)`` for the ``members`` (indices) of the
+    stacked NumPy pytrees ``arrays``, in calls of ``lanes`` members per device, the last
+    padded with copies of its first; the calls are dispatched before any result is read,
+    so the devices work together. Returns ``[(members in the call, outputs)]``."""
+    local_ctrl, outs = {}, []
+    for a, b, dev in _chunks(len(members), lanes):
+        idx = _padded(members, a, b, lanes)
+        ctrl = local_ctrl.setdefault(dev, jax.device_put(controller, dev))
+        outs.append((b - a, program(ctrl, *(jax.device_put(_take(x, idx), dev) for x in arrays))))
+    return outs
 
 
 def _start_pass(args, controller, start, lanes):
     """Every member's start state ``(x0, c0, flag0)`` as NumPy arrays."""
     n = int(jax.tree.leaves(args[0])[0].shape[0])
-    members = np.arange(n)
-    outs = []
-    for a, b, dev in _chunks(n, lanes):
-        idx = _padded(members, a, b, lanes)
-        p, g, t = (jax.device_put(_take(x, idx), dev) for x in args)
-        x0, c0, f0 = _start_jit(p, jax.device_put(controller, dev), g, t, start=start)
-        outs.append((b - a, dict(x0=x0, c0=c0, f0=f0)))
-    got = _gather(outs, ("x0", "c0", "f0"))
-    return got["x0"], got["c0"], got["f0"]
+    outs = _per_device(lambda ctrl, p, g, t: _start_jit(p, ctrl, g, t, start=start),
+                       args, np.arange(n), controller, lanes)
+    return tuple(np.concatenate([np.asarray(o[i])[:m] for m, o in outs]) for i in range(3))
 
 
 def _fixed_pass(args, starts, members, controller, method, n_steps, lanes, progress=None):
     """The ``members`` (indices) of ``args = (plants, gains, trajectories)`` (stacked,
-    NumPy) from their ``starts``, in ``n_steps`` equal steps over the horizon, in calls of
-    ``lanes`` members per device, the last padded with copies of its first."""
-    local_ctrl = {}
-    outs = []
-    for a, b, dev in _chunks(len(members), lanes):
-        idx = _padded(members, a, b, lanes)
-        p, g, t = (jax.device_put(_take(x, idx), dev) for x in args)
-        x0, c0, f0 = (jax.device_put(v[idx], dev) for v in starts)
-        ctrl = local_ctrl.setdefault(dev, jax.device_put(controller, dev))
-        outs.append((b - a, _pass_jit(p, ctrl, g, t, x0, c0, f0, method, np.int32(n_steps))))
-    got = _gather(outs, METRIC_KEYS)
+    NumPy) from their ``starts``, in ``n_steps`` equal steps over the horizon."""
+    outs = _per_device(lambda ctrl, p, g, t, x0, c0, f0: _pass_jit(p, ctrl, g, t, x0, c0, f0, method,
+                                                                   np.int32(n_steps)),
+                       args + tuple(starts), members, controller, lanes)
+    got = {k: np.concatenate([np.asarray(getattr(o, k))[:m] for m, o in outs]) for k in METRIC_KEYS}
     if progress is not None:
         progress.update(len(members))
     return got
