@@ -54,9 +54,28 @@ def each(fn, *pairs):
     return tuple(fn(*parts) for parts in zip(*pairs))
 
 
+# Members from which a vmapped computed_once materialises its value. One member's
+# kernels are scalar: recomputing a chain in each consumer is cheaper than the kernel
+# boundary a materialised value costs (one rollout on one core: 2.9-3.0 ms unmarked
+# against 3.9-4.0 ms materialised; BENCHMARKS.md, log row 53).
+ONCE_MIN_BATCH = 2
+
+
+@jax.custom_batching.custom_vmap
+def _once_primal(r):
+    return r
+
+
+@_once_primal.def_vmap
+def _once_batched(axis_size, in_batched, r):
+    if axis_size >= ONCE_MIN_BATCH:
+        r = r / (1.0 + 0.0 * r)
+    return r, in_batched[0]
+
+
 @jax.custom_jvp
 def _once(r):
-    return r / (1.0 + 0.0 * r)
+    return _once_primal(r)
 
 
 @_once.defjvp

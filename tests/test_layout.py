@@ -48,6 +48,12 @@ FUNCTION_IMPORTS: dict[tuple[str, str], str] = {
     ("biglide_jax.studies._dask", "distributed"): "optional (the `dask` extra) and heavy: loaded only "
                                                   "by a run given --scheduler or --workers",
     ("biglide_jax.studies._dask", "dask"): "comes with distributed, for its config, on the same runs only",
+    ("biglide_jax.analysis._linear", "control"): "python-control takes about 1.5 s to import (scipy.signal, "
+                                                 "matplotlib.pyplot), more than the rest of the package: "
+                                                 "loaded by the linear analysis only",
+    ("biglide_jax.analysis._frequency", "control"): "the same, for the frequency analysis",
+    ("biglide_jax.tuning._baselines", "cma"): "optional at run time (without it biglide tune reports "
+                                              "CMA-ES as n/a) and about 1.2 s to import with scipy.stats",
 }
 
 # Module-level imports under ``try``/``if``: fallbacks for a dependency that depends on the
@@ -57,8 +63,6 @@ GUARDED_IMPORTS = {
     ("biglide_jax.model._params", "tomli"): "its backport on Python 3.10, a dependency there",
     ("biglide_jax.studies._sweep", "tomllib"): "the TOML reader of the standard library from Python 3.11",
     ("biglide_jax.studies._sweep", "tomli"): "its backport on Python 3.10, a dependency there",
-    ("biglide_jax.tuning._baselines", "cma"): "optional at run time: without it biglide tune "
-                                              "reports CMA-ES as n/a",
     ("biglide_jax.io._animate", "imageio_ffmpeg"): "optional (the `video` extra): the ffmpeg binary "
                                                   "MP4 needs; GIF is written without it",
     ("biglide_jax.io._files", "fcntl"): "POSIX only: the lock of a sweep's directory (not taken on Windows)",

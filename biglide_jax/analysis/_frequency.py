@@ -4,13 +4,15 @@ antiresonances, loop-at-a-time margins, bandwidth, and the tables built from the
 Margins and bandwidth are python-control's (``control.margin``, ``control.bandwidth``)
 on single-input single-output loops: a 2x2 loop transfer is read one axis at a time,
 broken at that axis' force with the other axis' loop closed (loop-at-a-time margins).
+
+python-control is imported inside the functions that use it: it takes about 1.5 s to
+import (scipy.signal, matplotlib.pyplot), more than the rest of the package.
 """
 
 from __future__ import annotations
 
 import math
 
-import control
 import numpy as np
 
 from ..controllers import DEFAULT_OMEGA, PAPER_CONTROLLERS, make_controller
@@ -46,6 +48,7 @@ def _pairs(roots):
 
 def resonances(sys) -> list[dict]:
     """The oscillating pole pairs: natural frequency (rad/s) and damping ratio."""
+    import control
     return _pairs(control.poles(sys))
 
 
@@ -55,6 +58,7 @@ def _channel(sys, i) -> str:
 
 def antiresonances(sys) -> list[dict]:
     """The oscillating zero pairs of each diagonal channel ``input_i -> output_i``."""
+    import control
     out = []
     for i in range(min(sys.ninputs, sys.noutputs)):
         out += [dict(channel=_channel(sys, i), **z) for z in _pairs(control.zeros(sys[i, i]))]
@@ -78,6 +82,7 @@ def peaks(sys, omega=None) -> list[dict]:
 def axis_loops(loop) -> list:
     """The loop transfer of each axis, broken at its force with the other axis' loop
     closed (negative feedback); for a 1x1 loop the loop itself."""
+    import control
     n = loop.ninputs
     if n == 1:
         return [loop]
@@ -98,6 +103,7 @@ def margins(loop) -> list[dict]:
     """Per actuator (input) of ``loop``: ``control.margin`` of its loop-at-a-time
     transfer, as gain margin (ratio and dB), phase margin (deg) and the two crossover
     frequencies (rad/s); ``None`` where a margin does not exist (no crossing)."""
+    import control
     out = []
     for a, li in zip(ACTUATORS, axis_loops(loop)):
         gm, pm, wcg, wcp = control.margin(li)
@@ -110,6 +116,7 @@ def margins(loop) -> list[dict]:
 def bandwidth(closed_loop) -> list[dict]:
     """Per axis, ``control.bandwidth`` (-3 dB below the DC gain, rad/s) of the closed
     loop's ``r_i -> P_i`` channel, with its DC gain."""
+    import control
     out = []
     for i, a in enumerate(AXES):
         ch = closed_loop[i, i]
@@ -119,6 +126,7 @@ def bandwidth(closed_loop) -> list[dict]:
 
 def closed_loop_stable(closed_loop) -> tuple[bool, float]:
     """Whether every closed-loop pole has Re < 0, and the largest real part."""
+    import control
     worst = float(np.max(np.real(control.poles(closed_loop))))
     return worst < 0, worst
 

@@ -23,13 +23,15 @@ plants or the laws.
 Signals: forces ``Gamma_1, Gamma_2``; measurement ``P_x, P_y, dP_x, dP_y, q_1, q_2,
 dq_1, dq_2`` (with the ``both`` measurement also the motor encoders ``qa_1, qa_2, dqa_1,
 dqa_2``); reference ``r_x, r_y``; true pose ``x, y``.
+
+python-control is imported inside the functions that use it: it takes about 1.5 s to
+import (scipy.signal, matplotlib.pyplot), more than the rest of the package.
 """
 
 from __future__ import annotations
 
 import dataclasses
 
-import control
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -70,6 +72,7 @@ def plant_ss(plant, state, force, *, output: str = "pose", name: str = "plant") 
     """The plant linearised at ``state`` under ``force``: forces to the ``output``
     (``pose``: the measured pose; ``joint``: the measured joint positions; ``all``: the
     whole measurement and the true pose, the form the loop is built from)."""
+    import control
     if output not in (*OUTPUTS, "all"):
         raise ConfigError(f"unknown output {output!r}; allowed: {', '.join(OUTPUTS)}, all")
     state = jnp.asarray(state, dtype=float)
@@ -89,6 +92,7 @@ def controller_ss(controller, gains, measurement, P0, state, *, name: str = "con
     """``controller.force`` linearised at ``(measurement, reference P0 at rest, state)``:
     inputs the reference ``r_x, r_y`` and the measurement, outputs the forces, states the
     controller's own (none for the sliding modes: a static gain)."""
+    import control
     P0 = jnp.asarray(P0, dtype=float)
     m0 = jnp.asarray(measurement, dtype=float)
     c0 = jnp.asarray(state, dtype=float)
@@ -137,6 +141,7 @@ def linearize(plant, P0, controller=None, gains=None, *, output: str = "pose") -
     ``measurement``. For a plant whose rest force is set-valued (exact stick friction) the
     single-valued law of ``plant.for_root_solve()`` is used, as the equilibrium solve does.
     """
+    import control
     P0 = jnp.asarray(P0, dtype=float)
     rplant = plant.for_root_solve()
     G = plant_ss(rplant, rplant.rest_state(P0), rplant.holding_force(P0), output=output)

@@ -54,12 +54,18 @@ def vmapped_rollout(plants, controller, gains, trajectories, *, start="equilibri
 
     The state layout follows the batch size (:func:`vmap_layout`: rows from
     :data:`ROW_LAYOUT_MIN` members on, arrays below; the figures are beside it)."""
-    layout = vmap_layout(batch_size(plants))
+    n = batch_size(plants)
+    layout = vmap_layout(n)
 
     def one(plant, g, traj):
         return rollout(plant, controller, g, traj, start=start, sample_rate=sample_rate,
                        solver=solver, n_save=n_save, layout=layout)
 
+    if n == 1:
+        # Under jax.vmap every operation keeps a batch axis of one, which costs 1.5x the
+        # member run alone (one core: 4.4 against 2.9 ms; BENCHMARKS.md, log row 53).
+        member = jax.tree.map(lambda x: x[0], (plants, gains, trajectories))
+        return jax.tree.map(lambda x: x[None], one(*member))
     return jax.vmap(one)(plants, gains, trajectories)
 
 

@@ -19,19 +19,22 @@ its mean, random search as its first sample.
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import time
 
 import numpy as np
-
-try:
-    import cma
-except ImportError:  # optional at run time: without it biglide tune reports CMA-ES as n/a
-    cma = None
 
 from ._optimise import optimise
 
 RANDOM_BOX = 5.0  # raw parameters drawn uniformly in [-5, 5]: sigmoid(5) = 0.993 covers the set
 CMA_SIGMA0 = 2.0  # initial CMA-ES step in raw units: a fifth of the random-search box
+
+
+def have_cma() -> bool:
+    """Whether the ``cma`` package is installed (optional at run time: without it
+    ``biglide tune`` reports CMA-ES as n/a). It is imported only by :func:`cma_es`: with
+    scipy.stats it takes about 1.2 s, more than the rest of the package."""
+    return importlib.util.find_spec("cma") is not None
 
 
 def _trace_append(trace, rollouts, value, best):
@@ -41,8 +44,9 @@ def _trace_append(trace, rollouts, value, best):
 def cma_es(problem, budget: int, *, sigma0: float = CMA_SIGMA0, seed: int = 0, popsize: int | None = None,
            progress=None) -> dict:
     """CMA-ES on the raw parameters, ``budget`` rollouts (``budget // n`` evaluations)."""
-    if cma is None:
+    if not have_cma():
         raise ImportError("CMA-ES needs the cma package (pip install cma)")
+    import cma
     obj, eps = problem.objective, problem.final_eps
     n = obj.n
     evals = max(budget // n, 1)

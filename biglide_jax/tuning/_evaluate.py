@@ -117,7 +117,7 @@ def compare_blackbox(problem: Problem, history, budget: int, *, seed: int = 0, l
         trace.append(dict(rollouts=(k + 1) * n, objective=row["objective"], best=best))
     out["gradient"] = dict(best=float(best), trace=trace)
     t0 = time.perf_counter()
-    if bb.cma is not None:
+    if bb.have_cma():
         if log:
             log(f"CMA-ES at the same budget ({budget} rollouts)")
         r = bb.cma_es(problem, budget, seed=seed)
