@@ -26,6 +26,8 @@ from __future__ import annotations
 import json
 import os
 import pathlib
+import re
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -53,16 +55,20 @@ print(json.dumps(dict(rc=proc.returncode, wall_s=wall, peak_rss_bytes=rss,
 """
 
 
-def _env() -> dict:
+def _env(cache=None) -> dict:
+    """The user's environment less ``XLA_FLAGS`` and JAX's cache directory; ``cache``: the
+    commands' compilation cache (``BIGLIDE_COMPILATION_CACHE``), off when None."""
     e = dict(os.environ)
     e.pop("XLA_FLAGS", None)
+    e.pop("JAX_COMPILATION_CACHE_DIR", None)
+    e["BIGLIDE_COMPILATION_CACHE"] = str(cache) if cache is not None else "off"
     return e
 
 
-def timed(argv: list[str], *, timeout: float = 3600.0, cwd=None) -> dict:
+def timed(argv: list[str], *, timeout: float = 3600.0, cwd=None, cache=None) -> dict:
     """One command in a fresh process: its exit status, wall time and peak RSS."""
     proc = subprocess.run([sys.executable, "-c", _WRAPPER, *argv], capture_output=True, text=True,
-                          env=_env(), timeout=timeout, cwd=cwd)
+                          env=_env(cache), timeout=timeout, cwd=cwd)
     if proc.returncode != 0 or not proc.stdout.strip():
         raise RuntimeError(f"the timing wrapper failed (exit {proc.returncode}):\n{proc.stderr[-3000:]}")
     out = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -89,12 +95,24 @@ def _params_file(path: pathlib.Path, b_t: float):
     path.write_text(json.dumps({k: float(getattr(p, k)) for k in bj.PARAM_NAMES}))
 
 
+def _printed_rate(stdout: str):
+    """The marginal rate a command printed ("marginal throughput N rollouts/s"), or None."""
+    m = re.search(r"marginal throughput (\d+) rollouts/s", stdout)
+    return float(m.group(1)) if m else None
+
+
 def run_commands(*, b_t: float, samples: int = 100_000, eval_rows=(1024, 8192), log=print,
                  tune: bool = True, reproduce: bool = True) -> dict:
-    """Every command figure of the benchmark (the dict ``report.py`` renders)."""
+    """Every command figure of the benchmark (the dict ``report.py`` renders).
+
+    The commands share one compilation cache, empty at the start (a fresh machine):
+    the first eval and the sweep, reproduce and tune compile their programs ("cold"),
+    later runs of the same programs load them; reproduce and tune are run a second time
+    ("warm"), as a user's next run would be."""
     res = {}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = pathlib.Path(tmp)
+        cache = tmp / "xla-cache"
         params = tmp / "params.json"
         _params_file(params, b_t)
         ev = {}
@@ -104,8 +122,9 @@ def run_commands(*, b_t: float, samples: int = 100_000, eval_rows=(1024, 8192), 
             log(f"[bench] biglide eval, {n} rows x T1 ...")
             ev[n] = timed(biglide("eval", "--controller", "smc-bs", "--gains", str(table),
                                   "--trajectories", "T1", "--dm", "0", "--params", str(params),
-                                  "--no-progress", "--out", str(tmp / f"eval{n}.csv")))
+                                  "--no-progress", "--out", str(tmp / f"eval{n}.csv")), cache=cache)
             ev[n]["rows"] = n
+            ev[n]["printed_marginal_per_s"] = _printed_rate(ev[n]["stdout"])
         lo, hi = min(eval_rows), max(eval_rows)
         extra = ev[hi]["wall_s"] - ev[lo]["wall_s"]
         for n in eval_rows:
@@ -114,16 +133,21 @@ def run_commands(*, b_t: float, samples: int = 100_000, eval_rows=(1024, 8192), 
                            marginal_per_s=(hi - lo) / extra if extra > 0 else None)
         log(f"[bench] biglide sweep --samples {samples} ...")
         res["sweep"] = timed(biglide("sweep", "--controller", "smc-bs", "--samples", str(samples),
-                                     "--params", str(params), "--no-progress", "--out", str(tmp / "sweep")))
+                                     "--params", str(params), "--no-progress", "--out", str(tmp / "sweep")),
+                             cache=cache)
         res["sweep"]["summary"] = json.loads((tmp / "sweep" / "summary.json").read_text())
         res["sweep"]["samples"] = samples
         if reproduce:
-            log("[bench] biglide reproduce ...")
-            res["reproduce"] = timed(biglide("reproduce", "--no-progress", "--out", str(tmp / "repro")))
+            for key in ("reproduce", "reproduce_warm"):
+                log(f"[bench] biglide reproduce ({key}) ...")
+                shutil.rmtree(tmp / "repro", ignore_errors=True)
+                res[key] = timed(biglide("reproduce", "--no-progress", "--out", str(tmp / "repro")), cache=cache)
         if tune:
-            log("[bench] biglide tune --controller smc-bs ...")
-            res["tune"] = timed(biglide("tune", "--controller", "smc-bs", "--no-progress",
-                                        "--out", str(tmp / "tune")))
+            for key in ("tune", "tune_warm"):
+                log(f"[bench] biglide tune --controller smc-bs ({key}) ...")
+                shutil.rmtree(tmp / "tune", ignore_errors=True)
+                res[key] = timed(biglide("tune", "--controller", "smc-bs", "--no-progress",
+                                         "--out", str(tmp / "tune")), cache=cache)
         log("[bench] the tuner's gradient against its forward batch ...")
         proc = subprocess.run([sys.executable, str(HERE / "commands.py"), "gradient"],
                               capture_output=True, text=True, env=_env(), timeout=1800)

@@ -255,15 +255,18 @@ def commands_report(cm: dict, c: dict, sp: dict) -> str:
     L = ["### (g) The commands as users run them (whole processes, default options)\n"]
     L.append("Each command is a fresh `python -m biglide_jax.cli ...` process (the `biglide` entry "
              "point) with the user's environment less `XLA_FLAGS`; wall time from outside, peak "
-             "resident memory of the process and everything it waited for.\n")
+             "resident memory of the process and everything it waited for. The commands share one "
+             "compilation cache (`BIGLIDE_COMPILATION_CACHE`), empty at the start: \"cold\" runs "
+             "compile their programs, \"warm\" ones (a user's next run) load them.\n")
     L.append("| command | wall (s) | peak RSS (MiB) |")
     L.append("|---|---|---|")
     evals = sorted(cm["eval"]["runs"].items(), key=lambda kv: int(kv[0]))
     runs = [(f"`biglide eval`, {n} gain rows x T1", r) for n, r in evals]
     runs.append((f"`biglide sweep --samples {cm['sweep']['samples']}` (T1-T4)", cm["sweep"]))
     for key, label in (("reproduce", "`biglide reproduce`"), ("tune", "`biglide tune --controller smc-bs`")):
-        if key in cm:
-            runs.append((label, cm[key]))
+        for k, when in ((key, "cold"), (f"{key}_warm", "warm")):
+            if k in cm:
+                runs.append((f"{label} ({when})", cm[k]))
     for label, r in runs:
         L.append(f"| {label} | {r['wall_s']:.1f} | {r['peak_rss_bytes'] / 2**20:.0f} |")
     stable = ", ".join(f"{n} rows: {r['stable']} stable" for n, r in evals)
@@ -289,12 +292,21 @@ def commands_report(cm: dict, c: dict, sp: dict) -> str:
     L.append(f"| `biglide sweep --samples {sw['samples']}` ({rollouts} rollouts) | {sw['wall_s'] / 60:.1f} min, "
              f"{sw['peak_rss_bytes'] / 2**30:.2f} GiB | <= 3 min, <= 4 GiB | "
              f"{_met(sw['wall_s'] <= 180 and sw['peak_rss_bytes'] <= 4 * 2**30)} |")
-    if "reproduce" in cm:
-        L.append(f"| `biglide reproduce` | {cm['reproduce']['wall_s']:.0f} s | <= 90 s | "
-                 f"{_met(cm['reproduce']['wall_s'] <= 90)} |")
-    if "tune" in cm:
-        L.append(f"| `biglide tune --controller smc-bs` | {cm['tune']['wall_s']:.0f} s | <= 40 s | "
-                 f"{_met(cm['tune']['wall_s'] <= 40)} |")
+    printed = [r.get("printed_marginal_per_s") for _, r in evals]
+    if printed[-1]:
+        pm = printed[-1]
+        L.append(f"| `biglide eval` marginal rate as the command prints it ({evals[-1][0]} rows: the blocks "
+                 f"after the first) | {pm:.0f}/s = {pm / c['per_s']:.1f}x the C loop | >= 5x C | "
+                 f"{_met(pm >= 5 * c['per_s'])} |")
+    for key, label, limit in (("reproduce", "`biglide reproduce`", 90),
+                              ("tune", "`biglide tune --controller smc-bs`", 40)):
+        if key in cm:
+            warm = cm.get(f"{key}_warm")
+            both = f"{cm[key]['wall_s']:.0f} s cold" + (f", {warm['wall_s']:.0f} s warm" if warm else "")
+            met = _met(cm[key]["wall_s"] <= limit)
+            if warm and cm[key]["wall_s"] > limit:
+                met += f" cold; {_met(warm['wall_s'] <= limit)} warm"
+            L.append(f"| {label} | {both} | <= {limit} s | {met} |")
     L.append(f"| one gradient of the tuner's objective ({g['scenarios']} scenarios) | "
              f"{g['ratio']:.2f}x its forward batch ({g['gradient_s'] * 1e3:.0f} against "
              f"{g['forward_s'] * 1e3:.0f} ms) | <= 3x | {_met(g['ratio'] <= 3)} |")

@@ -6,10 +6,11 @@ import os
 import subprocess
 import sys
 
+import jax
 import pytest
 
 import biglide_jax as bj
-from biglide_jax.cli import main
+from biglide_jax.cli import CACHE_ENV, main, use_compilation_cache
 
 
 def _last_json(capsys):
@@ -136,3 +137,25 @@ def test_reproduce_writes_everything(tmp_path, capsys):
                                  "stable", "failure"]
     assert len(list(tmp_path.glob("*.png"))) >= 4
     assert "## The paper's claims" in (tmp_path / "report.md").read_text()
+
+
+@pytest.mark.parametrize("jax_dir, setting, expected", [
+    ("/users/own", None, None),          # JAX's own variable: JAX reads it, nothing set
+    (None, "off", None),                 # turned off
+    (None, "{tmp}/mine", "{tmp}/mine"),  # a directory of the user's choice
+    (None, None, "{tmp}/xdg/biglide-jax/xla"),  # the default, under XDG_CACHE_HOME
+])
+def test_commands_keep_compiled_programs(monkeypatch, tmp_path, jax_dir, setting, expected):
+    before = jax.config.jax_compilation_cache_dir
+    for name, value in (("JAX_COMPILATION_CACHE_DIR", jax_dir), (CACHE_ENV, setting)):
+        if value is None:
+            monkeypatch.delenv(name, raising=False)
+        else:
+            monkeypatch.setenv(name, value.format(tmp=tmp_path))
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    try:
+        use_compilation_cache()
+        got = jax.config.jax_compilation_cache_dir
+        assert got == (before if expected is None else expected.format(tmp=tmp_path))
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import pathlib
 import sys
 
@@ -47,8 +48,9 @@ def add_parser(sub, parents):
     add_progress_option(sp)
     add_cluster_options(sp, "block of --chunk rollouts")
     sp.add_argument("--chunk", type=positive_int, default=CLUSTER_CHUNK, metavar="N",
-                    help=f"rollouts per cluster task with --scheduler/--workers (default {CLUSTER_CHUNK}; "
-                         "no effect in-process)")
+                    help=f"rollouts per block (default {CLUSTER_CHUNK}): one cluster task each with "
+                         "--scheduler/--workers; in-process, the steps of the progress bar and of the "
+                         "marginal rate (the results do not depend on it)")
     sp.add_argument("--out", required=True, metavar="FILE", help="results, .csv or .parquet")
     sp.set_defaults(func=cmd_eval)
     return sp
@@ -94,7 +96,9 @@ def cmd_eval(args) -> int:
     bar.close()
     write_table(res, args.out)
     info = res.attrs
+    rate = info["marginal_rollouts_per_s"]
+    rate = (f"marginal throughput {rate:.0f} rollouts/s (blocks after the first)" if math.isfinite(rate)
+            else "one block: no marginal throughput (compilation included)")
     print(f"wrote {len(res)} rows to {args.out} ({info['rollouts']} rollouts, {int(res['stable'].sum())} "
-          f"stable, {int((~table.valid).sum())} gain rows skipped) in {info['seconds']:.1f} s; "
-          f"marginal throughput {info['marginal_rollouts_per_s']:.0f} rollouts/s")
+          f"stable, {int((~table.valid).sum())} gain rows skipped) in {info['seconds']:.1f} s; {rate}")
     return 0

@@ -15,13 +15,13 @@ from __future__ import annotations
 
 from typing import Sequence
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh
 
 from ._closedloop import Rollout, SolverConfig, failure_reason, rollout
+from ._jit import filter_jit
 
 METRIC_KEYS = ("iae", "isv", "failure", "t_end")
 # Members from which vmapped_rollout carries the state as rows. Once the layers' outputs
@@ -47,7 +47,7 @@ def batch_size(tree) -> int:
     return int(jax.tree.leaves(tree)[0].shape[0])
 
 
-@eqx.filter_jit
+@filter_jit
 def vmapped_rollout(plants, controller, gains, trajectories, *, start="equilibrium",
                     sample_rate=None, solver=SolverConfig(), n_save=0) -> Rollout:
     """``rollout`` vmapped over stacked ``plants``, ``gains`` and ``trajectories``.

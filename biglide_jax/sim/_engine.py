@@ -51,13 +51,13 @@ from __future__ import annotations
 
 import dataclasses
 
-import equinox as eqx
 import jax
 import numpy as np
 
 from .._errors import ConfigError
 from ._batch import LANES, METRIC_KEYS, run_stacked
 from ._fixedstep import integrate_uniform, start_states
+from ._jit import filter_jit
 from ._solver import SOLVERS, SolverConfig
 
 __all__ = ["ADAPTIVE", "ENGINES", "FAST", "AccuracyContract", "Engine", "as_engine", "engine_labels",
@@ -148,8 +148,8 @@ def _start_members(plant, controller, gains, traj, *, start):
 # program per call, dispatched to each device in turn (asynchronously, so the devices
 # work together), as the adaptive path does: a program partitioned over the devices
 # (``shard_map``) hung XLA's CPU runtime in some of the commands' runs.
-_start_jit = eqx.filter_jit(_start_members)
-_pass_jit = eqx.filter_jit(integrate_uniform)
+_start_jit = filter_jit(_start_members)
+_pass_jit = filter_jit(integrate_uniform)
 
 
 def _chunks(n, lanes):

@@ -143,9 +143,9 @@ class EvalTask:
     engine: Engine
 
 
-def eval_members(task: EvalTask, gain_values: dict, ti, di, progress=None) -> dict:
+def eval_members(task: EvalTask, gain_values: dict, ti, di) -> dict:
     """Run the members (gains ``gain_values[key][j]`` on trajectory ``ti[j]`` at payload
-    ``dms[di[j]]``): the work of a whole in-process evaluation, or of one task on a Dask
+    ``dms[di[j]]``): one block of an evaluation, in-process or as a task on a Dask
     worker; :func:`~biglide_jax.sim.run_members`'s arrays."""
     ctrl = make_controller(task.controller, task.params, task.sign)
     gtype = ctrl.gains_type
@@ -158,10 +158,10 @@ def eval_members(task: EvalTask, gain_values: dict, ti, di, progress=None) -> di
     plants = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), base)
     plants = _with_dm(plants, np.asarray(task.dms, dtype=float)[np.asarray(di)])
     return run_members(plants, ctrl, gains, traj_b, engine=task.engine, lanes=task.lanes,
-                       start=task.start, solver=task.solver, progress=progress)
+                       start=task.start, solver=task.solver)
 
 
-CLUSTER_CHUNK = 1024  # members per Dask task
+CLUSTER_CHUNK = 1024  # members per block (a Dask task, or a step of the progress in-process)
 
 
 def evaluate(controller: str, table: GainTable, *, trajectories=("T1", "T2", "T3", "T4"),
@@ -182,9 +182,11 @@ def evaluate(controller: str, table: GainTable, *, trajectories=("T1", "T2", "T3
     verified fixed step, e.g. "fixed 2 ms", or "adaptive"; "" when skipped). ``frame.attrs``
     holds ``seconds``, ``rollouts`` and ``marginal_rollouts_per_s``.
 
-    ``scheduler`` (a Dask scheduler's address, or a ``distributed.Client``) or
-    ``workers`` (a local cluster of that many processes) runs the members on a Dask
-    cluster, ``chunk`` members per task; the table is the same, value for value.
+    The members run in blocks of ``chunk``; the marginal rate is that of the blocks after
+    the first (which pays for compilation), NaN with one block. ``scheduler`` (a Dask
+    scheduler's address, or a ``distributed.Client``) or ``workers`` (a local cluster of
+    that many processes) runs the blocks on a Dask cluster, one task each; the table is
+    the same, value for value.
     """
     on_cluster = check_cluster_options(scheduler, workers)
     if not isinstance(chunk, int) or isinstance(chunk, bool) or chunk < 1:
@@ -207,17 +209,22 @@ def evaluate(controller: str, table: GainTable, *, trajectories=("T1", "T2", "T3
     t0 = time.perf_counter()
     timer = _Timer(progress)
     out = None
+    # Blocks of ``chunk`` members: a cluster's tasks, or in-process the steps of the
+    # progress bar and of the marginal rate (a member's result is the same in any block).
+    blocks = [(lo, min(lo + chunk, n)) for lo in range(0, n, chunk)]
+    args = [(task, {k: v[lo:hi] for k, v in values.items()}, ti[lo:hi], di[lo:hi]) for lo, hi in blocks]
+    parts = [None] * len(blocks)
     if n and on_cluster:
-        blocks = [(lo, min(lo + chunk, n)) for lo in range(0, n, chunk)]
-        args = [(task, {k: v[lo:hi] for k, v in values.items()}, ti[lo:hi], di[lo:hi]) for lo, hi in blocks]
-        parts = [None] * len(blocks)
         with cluster_client(scheduler, workers, say=_say) as client:
             for b, res in map_chunks(client, eval_members, args, name="eval-chunk"):
                 parts[b] = res
                 timer.update(blocks[b][1] - blocks[b][0])
-        out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     elif n:
-        out = eval_members(task, values, ti, di, progress=timer)
+        for b, block in enumerate(args):
+            parts[b] = eval_members(*block)
+            timer.update(blocks[b][1] - blocks[b][0])
+    if n:
+        out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     labels = engine_labels(engine, out["engine"]) if n else []
     seconds = time.perf_counter() - t0
 
