@@ -5,9 +5,10 @@ as ``biglide``) with the user's environment less ``XLA_FLAGS`` (the commands set
 and its wall time and peak resident memory (of the process and everything it waited for,
 ``getrusage(RUSAGE_CHILDREN)`` in a wrapper process of its own) are recorded:
 
-* ``biglide eval`` over gain tables of 1,024 and 8,192 rows x T1 (no payload): the
-  marginal rate ``(8192 - 1024) / (t_8192 - t_1024)`` leaves out import and compilation,
-  which both runs pay alike;
+* ``biglide eval`` over gain tables of 1,024 and 8,192 rows x T1 (no payload), after a
+  first (cold) run of 1,024 rows has filled the compilation cache: the marginal rate
+  ``(8192 - 1024) / (t_8192 - t_1024)`` leaves out import, tracing and loading the
+  programs, which both runs pay alike; and the rate the 8,192-row run prints;
 * ``biglide sweep --samples N`` over T1-T4 (``4 N`` rollouts), on the same parameters;
 * ``biglide reproduce`` (the built-in paper parameters);
 * ``biglide tune --controller smc-bs`` with its defaults;
@@ -115,21 +116,27 @@ def run_commands(*, b_t: float, samples: int = 100_000, eval_rows=(1024, 8192), 
         cache = tmp / "xla-cache"
         params = tmp / "params.json"
         _params_file(params, b_t)
-        ev = {}
-        for n in eval_rows:
+        def run_eval(n):
             table = tmp / f"gains{n}.csv"
             _gain_table(table, n)
-            log(f"[bench] biglide eval, {n} rows x T1 ...")
-            ev[n] = timed(biglide("eval", "--controller", "smc-bs", "--gains", str(table),
-                                  "--trajectories", "T1", "--dm", "0", "--params", str(params),
-                                  "--no-progress", "--out", str(tmp / f"eval{n}.csv")), cache=cache)
-            ev[n]["rows"] = n
-            ev[n]["printed_marginal_per_s"] = _printed_rate(ev[n]["stdout"])
+            r = timed(biglide("eval", "--controller", "smc-bs", "--gains", str(table),
+                              "--trajectories", "T1", "--dm", "0", "--params", str(params),
+                              "--no-progress", "--out", str(tmp / f"eval{n}.csv")), cache=cache)
+            return dict(r, rows=n, printed_marginal_per_s=_printed_rate(r["stdout"]))
+
         lo, hi = min(eval_rows), max(eval_rows)
+        # A first run fills the cache, so that both runs of the difference load the same
+        # programs (a cold one would put its compilation into the difference).
+        log(f"[bench] biglide eval, {lo} rows x T1, cold ...")
+        eval_cold = run_eval(lo)
+        ev = {}
+        for n in eval_rows:
+            log(f"[bench] biglide eval, {n} rows x T1 ...")
+            ev[n] = run_eval(n)
         extra = ev[hi]["wall_s"] - ev[lo]["wall_s"]
         for n in eval_rows:
             ev[n]["stable"] = int(pd.read_csv(tmp / f"eval{n}.csv")["stable"].sum())
-        res["eval"] = dict(runs={str(k): v for k, v in ev.items()},
+        res["eval"] = dict(runs={str(k): v for k, v in ev.items()}, cold=eval_cold,
                            marginal_per_s=(hi - lo) / extra if extra > 0 else None)
         log(f"[bench] biglide sweep --samples {samples} ...")
         res["sweep"] = timed(biglide("sweep", "--controller", "smc-bs", "--samples", str(samples),

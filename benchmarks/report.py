@@ -237,9 +237,9 @@ def report(res) -> str:
     if res.get("commands"):
         L.append(commands_report(res["commands"], c, sp))
     L.append("### Reproduce\n")
-    L.append("```bash\n. .venv/bin/activate\npython benchmarks/run.py            # about 25 min; "
+    L.append("```bash\n. .venv/bin/activate\npython benchmarks/run.py            # about 50 min; "
              "writes BENCHMARKS.md\npython benchmarks/run.py --no-commands   # without (g), "
-             "about 12 min\npython benchmarks/run.py --quick    # batches 1 "
+             "about 16 min\npython benchmarks/run.py --quick    # batches 1 "
              "and 64 only, small commands, a smoke test\n" + c["build"].split("  (")[0] + "   # what the C baseline is "
              "built with\n```\n")
     L.append(f"C build: `{c['build']}`.\n")
@@ -261,7 +261,10 @@ def commands_report(cm: dict, c: dict, sp: dict) -> str:
     L.append("| command | wall (s) | peak RSS (MiB) |")
     L.append("|---|---|---|")
     evals = sorted(cm["eval"]["runs"].items(), key=lambda kv: int(kv[0]))
-    runs = [(f"`biglide eval`, {n} gain rows x T1", r) for n, r in evals]
+    runs = [(f"`biglide eval`, {n} gain rows x T1" + (" (warm)" if "cold" in cm["eval"] else ""), r)
+            for n, r in evals]
+    if "cold" in cm["eval"]:
+        runs.insert(0, (f"`biglide eval`, {cm['eval']['cold']['rows']} gain rows x T1 (cold)", cm["eval"]["cold"]))
     runs.append((f"`biglide sweep --samples {cm['sweep']['samples']}` (T1-T4)", cm["sweep"]))
     for key, label in (("reproduce", "`biglide reproduce`"), ("tune", "`biglide tune --controller smc-bs`")):
         for k, when in ((key, "cold"), (f"{key}_warm", "warm")):

@@ -1,7 +1,7 @@
 """Run the throughput benchmark and write its section of BENCHMARKS.md.
 
-    python benchmarks/run.py                      # full run, about 25 minutes on 2 cores
-    python benchmarks/run.py --no-commands        # without the commands (g), about 12 minutes
+    python benchmarks/run.py                      # full run, about 50 minutes on 2 cores
+    python benchmarks/run.py --no-commands        # without the commands (g), about 16 minutes
     python benchmarks/run.py --quick --no-write   # batches 1 and 64 only, printed (about 6 min)
 
 The measurements are ``harness.py`` (JAX in subprocesses: ``workers.py``, ``startup.py``),
@@ -35,7 +35,7 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--scipy-runs", type=int, default=3, help="SciPy rollouts timed (default: %(default)s)")
     ap.add_argument("--no-commands", action="store_true",
                     help="skip (g), the biglide commands as users run them (eval, sweep, reproduce, "
-                         "tune: about 12 minutes)")
+                         "tune, each cold and warm: about 33 minutes)")
     ap.add_argument("--no-write", action="store_true", help="print the report instead of writing it")
     return ap
 
