@@ -116,6 +116,7 @@ def run_commands(*, b_t: float, samples: int = 100_000, eval_rows=(1024, 8192), 
         cache = tmp / "xla-cache"
         params = tmp / "params.json"
         _params_file(params, b_t)
+
         def run_eval(n):
             table = tmp / f"gains{n}.csv"
             _gain_table(table, n)

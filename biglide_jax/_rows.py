@@ -54,13 +54,10 @@ def each(fn, *pairs):
     return tuple(fn(*parts) for parts in zip(*pairs))
 
 
-# Members from which a vmapped computed_once materialises its value. One member's
-# kernels are scalar: recomputing a chain in each consumer is cheaper than the kernel
-# boundary a materialised value costs (one rollout on one core: 2.9-3.0 ms unmarked
-# against 3.9-4.0 ms materialised; BENCHMARKS.md, log row 53).
-ONCE_MIN_BATCH = 2
-
-
+# One member (unvmapped, or a vmap of one) is left as it is: its kernels are scalar, and
+# recomputing a chain in each consumer is cheaper than the kernel boundary a materialised
+# value costs (one rollout on one core: 2.9-3.0 ms unmarked against 3.9-4.0 ms
+# materialised; BENCHMARKS.md, log row 53).
 @jax.custom_batching.custom_vmap
 def _once_primal(r):
     return r
@@ -68,7 +65,7 @@ def _once_primal(r):
 
 @_once_primal.def_vmap
 def _once_batched(axis_size, in_batched, r):
-    if axis_size >= ONCE_MIN_BATCH:
+    if axis_size > 1:
         r = r / (1.0 + 0.0 * r)
     return r, in_batched[0]
 
@@ -93,6 +90,7 @@ def computed_once(rs):
     cannot prove to be one (``1 + 0 r``, not folded for floats) makes the chain
     expensive, so it is materialised once and read by every consumer (an
     ``optimization_barrier`` does not: XLA's CPU pipeline removes it before fusion). The
-    derivative is the identity (a custom JVP). A non-finite value becomes NaN, which is
+    derivative is the identity (a custom JVP). On one member it is the identity (see
+    ``_once_primal``). A non-finite value becomes NaN, which is
     still a non-finite state to the failure bits. Measured in BENCHMARKS.md, log row 50."""
     return jax.tree.map(lambda r: _once(r) if jnp.issubdtype(jnp.result_type(r), jnp.floating) else r, rs)

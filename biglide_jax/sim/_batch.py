@@ -53,7 +53,8 @@ def vmapped_rollout(plants, controller, gains, trajectories, *, start="equilibri
     """``rollout`` vmapped over stacked ``plants``, ``gains`` and ``trajectories``.
 
     The state layout follows the batch size (:func:`vmap_layout`: rows from
-    :data:`ROW_LAYOUT_MIN` members on, arrays below; the figures are beside it)."""
+    :data:`ROW_LAYOUT_MIN` members on, arrays below; the figures are beside it); one
+    member runs unvmapped (:func:`vmap_members`)."""
     n = batch_size(plants)
     layout = vmap_layout(n)
 
@@ -61,12 +62,18 @@ def vmapped_rollout(plants, controller, gains, trajectories, *, start="equilibri
         return rollout(plant, controller, g, traj, start=start, sample_rate=sample_rate,
                        solver=solver, n_save=n_save, layout=layout)
 
-    if n == 1:
-        # Under jax.vmap every operation keeps a batch axis of one, which costs 1.5x the
-        # member run alone (one core: 4.4 against 2.9 ms; BENCHMARKS.md, log row 53).
-        member = jax.tree.map(lambda x: x[0], (plants, gains, trajectories))
-        return jax.tree.map(lambda x: x[None], one(*member))
-    return jax.vmap(one)(plants, gains, trajectories)
+    return vmap_members(one, n, (0, 0, 0), plants, gains, trajectories)
+
+
+def vmap_members(fn, n: int, in_axes, *args):
+    """``jax.vmap(fn, in_axes)(*args)`` over ``n`` members; a batch of one runs as the
+    member alone, its outputs given the batch axis back. (Under ``jax.vmap`` every
+    operation keeps a batch axis of one, which costs 1.5x the member run alone: one core,
+    4.4 against 2.9 ms; BENCHMARKS.md, log row 53.)"""
+    if n != 1:
+        return jax.vmap(fn, in_axes=in_axes)(*args)
+    member = [a if ax is None else jax.tree.map(lambda x: x[0], a) for a, ax in zip(args, in_axes)]
+    return jax.tree.map(lambda x: x[None], fn(*member))
 
 
 def batch_mesh() -> Mesh:

@@ -35,7 +35,7 @@ from .._errors import ConfigError
 from .._failure import FLAG_NONFINITE, FLAG_SOLVER
 from .._rows import rows, stack_rows
 from ._adjoint import ADJOINTS, scan_steps
-from ._batch import vmap_layout
+from ._batch import vmap_layout, vmap_members
 from ._closedloop import ClosedLoop, Rollout, initial_state, rollout
 from ._crossing import bisect_crossing, hermite, step_back
 from ._solver import SolverConfig, explicit_tableau
@@ -131,12 +131,13 @@ def batched_rollout(plant, controller, gains, trajectory, *, in_axes=(None, 0, N
     if adjoint not in ADJOINTS:
         raise ConfigError(f"unknown adjoint {adjoint!r}; allowed: {', '.join(ADJOINTS)}")
     if solver.dt is None:
-        layout = vmap_layout(batch_size((plant, gains, trajectory), axes))
+        n = batch_size((plant, gains, trajectory), axes)
+        layout = vmap_layout(n)
 
         def one(pl, g, tr):
             return rollout(pl, controller, g, tr, start=start, solver=solver, layout=layout)
 
-        return jax.vmap(one, in_axes=axes)(plant, gains, trajectory)
+        return vmap_members(one, n, axes, plant, gains, trajectory)
     batch_size((plant, gains, trajectory), axes)  # refuses an unbatched call
     x0, c0, flag0 = start_states(plant, controller, gains, trajectory, axes, start)
     return integrate(plant, controller, gains, trajectory, x0, c0, flag0, solver, dtype, adjoint)
