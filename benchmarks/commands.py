@@ -168,7 +168,8 @@ def run_commands(*, b_t: float, samples: int = 100_000, eval_rows=(1024, 8192), 
 
 def gradient_worker(reps: int = 3) -> dict:
     """The tuner's objective (its default config) at its starting point: the best of
-    ``reps`` forward batches and of ``reps`` gradients, after one compiling call each."""
+    ``reps`` forward batches and of ``reps`` gradients in the tuner's default mode, after
+    one compiling call each."""
     cfg = TuneConfig(controller="smc-bs")
     problem = build_problem(cfg, None)
     obj = problem.objective
@@ -184,7 +185,7 @@ def gradient_worker(reps: int = 3) -> dict:
         return min(times)
 
     fwd = best(lambda: obj.value(raw, eps)[0])
-    grad = best(lambda: obj.value_and_grad(raw, eps)[1])
+    grad = best(lambda: obj.value_and_grad(raw, eps, cfg.grad_mode)[1])
     return dict(scenarios=obj.n, forward_s=fwd, gradient_s=grad, ratio=grad / fwd)
 
 

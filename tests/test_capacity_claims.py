@@ -18,7 +18,7 @@ import pytest
 import biglide_jax as bj
 import biglide_jax.studies._reproduce as rp
 from biglide_jax.sim._batch import run_batch
-from biglide_jax.studies._capacity import payload_capacity
+from biglide_jax.studies._capacity import payload_capacities, payload_capacity
 
 PARAMS = bj.paper_params()
 DM_MAX = 0.816
@@ -53,6 +53,23 @@ def test_capacity_equals_brute_force_scan(kind, name):
         interior += 0 < first_bad < row.size
         ends += first_bad == row.size
     assert interior >= 1 and ends >= 1, "both outcomes of the search must be met"
+
+
+def test_searches_run_together_equal_each_run_alone():
+    """Several searches in one batch per round (as the tuner's report runs its four) find
+    what each finds alone, bit for bit, and count the same rollouts."""
+    ctrl = bj.make_controller("ctc", PARAMS)
+    base = {t: ctrl.default_gains(10.0, bj.paper_trajectory(t).start) for t in TRAJS}
+    slow = {t: ctrl.default_gains(6.0, bj.paper_trajectory(t).start) for t in TRAJS}
+    searches = [(base, DM_MAX), (slow, DM_MAX), (base, 3 * DM_MAX)]
+    together = [0]
+    found = payload_capacities(PARAMS, "rigid", "ctc", searches, iters=2, counter=together)
+    alone = [0]
+    each = [payload_capacity(PARAMS, "rigid", "ctc", gains=g, dm_max=d, iters=2, counter=alone)
+            for g, d in searches]
+    assert found == each
+    assert together[0] == alone[0] == 3 * 2 * len(TRAJS) * 3
+    assert len({tuple(c.values()) for c in found}) > 1, "the searches must differ to test anything"
 
 
 # --------------------------------------------------------------------------------------

@@ -74,8 +74,9 @@ def add_parser(sub, parents):
                     help=f"second-moment decay of adam/adamw/adabelief (default {DEFAULT_B2:g}, see the docs)")
     sp.add_argument("--schedule", default="cosine", choices=list(SCHEDULES),
                     help="learning-rate schedule (default cosine decay to 10 %%)")
-    sp.add_argument("--grad-mode", default="auto", choices=list(GRAD_MODES),
-                    help="auto: time forward and reverse mode once and use the faster (default)")
+    sp.add_argument("--grad-mode", default="reverse", choices=list(GRAD_MODES),
+                    help="reverse (default: its cost does not grow with the number of gains), "
+                         "forward, or auto: time both once (12-30 s more) and use the faster")
     sp.add_argument("--checkpoint-every", type=int, default=DEFAULT_CHECKPOINT_EVERY, metavar="N",
                     help=f"checkpoint interval in steps (default {DEFAULT_CHECKPOINT_EVERY})")
     sp.add_argument("--fresh", action="store_true", help="ignore an existing checkpoint in DIR")

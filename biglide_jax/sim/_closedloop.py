@@ -187,9 +187,16 @@ def _like(rs, ref):
 def equilibrium_state(plant, controller, gains, P0, *, max_steps: int = 100):
     """The closed loop at rest with the reference frozen at ``P0`` (MODEL.md).
 
-    A Newton root solve (optimistix, implicit gradients) on the accelerations and the
-    controller-state rates, with all velocities zero, started from the plant's own rest
-    state. Returns ``(plant state, controller state, failure flag)``.
+    A Newton root solve (optimistix) on the accelerations and the controller-state
+    rates, with all velocities zero, started from the plant's own rest state. Returns
+    ``(plant state, controller state, failure flag)``.
+
+    Its derivatives follow from the implicit function theorem, ``dz*/dθ = -(∂r/∂z)^{-1}
+    ∂r/∂θ`` at the root (``jax.lax.custom_root``, a dense solve of the small Jacobian),
+    not from optimistix's own implicit adjoint: that one checks its linear solve with a
+    host callback, and JAX keeps no compiled program that holds one in its persistent
+    cache, so every gradient program of the tuner was compiled again in every run
+    (BENCHMARKS.md, log row 58).
     """
     rplant = plant.for_root_solve()
     rctrl = controller.for_root_solve()
@@ -205,8 +212,12 @@ def equilibrium_state(plant, controller, gains, P0, *, max_steps: int = 100):
         return jnp.concatenate([rplant.vector_field(x, F)[n:], dc])
 
     solver = optx.Newton(rtol=1e-11, atol=1e-13)
-    sol = optx.root_find(residual, solver, z0, max_steps=max_steps, throw=False)
-    z = sol.value
+
+    def newton(f, z_init):
+        return optx.root_find(lambda z_, _: f(z_), solver, z_init, max_steps=max_steps,
+                              throw=False).value
+
+    z = jax.lax.custom_root(lambda z_: residual(z_, None), z0, newton, _dense_tangent_solve)
     x = jnp.concatenate([z[:n], jnp.zeros(n)])
     res = residual(z, None)
     # Judged by the residual, not by Newton's own stopping test: with a steep boundary
@@ -217,6 +228,11 @@ def equilibrium_state(plant, controller, gains, P0, *, max_steps: int = 100):
     x = jnp.where(ok, x, plant.rest_state(P0))
     c = jnp.where(ok, z[n:], controller.init_state())
     return x, c, flag
+
+
+def _dense_tangent_solve(linear, b):
+    """``x`` with ``linear(x) = b``, through the dense Jacobian of ``linear``."""
+    return jnp.linalg.solve(jax.jacfwd(linear)(b), b)
 
 
 def initial_state(plant, controller, gains, P0, start: str):

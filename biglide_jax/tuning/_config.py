@@ -77,7 +77,10 @@ class TuneConfig:
     optimizer: str = "adam"
     b2: float = DEFAULT_B2  # second-moment decay of adam / adamw / adabelief
     schedule: str = "cosine"
-    grad_mode: str = "auto"
+    # Reverse mode's cost does not grow with the number of gains. Over five controllers'
+    # tunes it was within 1.3x of forward mode's per step and up to 2.9x faster, while
+    # "auto" spends 12-30 s tracing and compiling the mode it then drops (log row 58).
+    grad_mode: str = "reverse"
     checkpoint_every: int = DEFAULT_CHECKPOINT_EVERY
     capacity_iters: int = 6
     exact_eval: bool = True

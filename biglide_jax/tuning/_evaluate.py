@@ -12,7 +12,7 @@ import time
 import numpy as np
 
 from ..sim._closedloop import SolverConfig
-from ..studies._capacity import payload_capacity
+from ..studies._capacity import payload_capacities
 from ..studies._eval import evaluate, parse_gain_table, read_table
 from ..studies._tuned import targets
 from ..trajectories._trajectories import paper_trajectory
@@ -85,19 +85,17 @@ def evaluate_result(problem: Problem, gains, out_dir, *, counter, log=None) -> d
         base = {t: ctrl.default_gains(cfg.omega, paper_trajectory(t).start) for t in names}
         tuned = {t: gains for t in names}
         dm_max = float(params.dm_paper)
-        for label, g in (("baseline", base), ("tuned", tuned)):
-            per = payload_capacity(params, cfg.plant, cfg.controller, gains=g, dm_max=dm_max,
+        # Beyond the study's range too, for information: up to three times the paper's
+        # payload. All four searches share each round's batch.
+        searches = [(base, dm_max), (tuned, dm_max), (base, 3 * dm_max), (tuned, 3 * dm_max)]
+        found = payload_capacities(params, cfg.plant, cfg.controller, searches,
                                    iters=cfg.capacity_iters, measurement=cfg.measurement,
                                    counter=counter)
+        for label, per in zip(("baseline", "tuned"), found[:2]):
             cap[label] = dict(per_trajectory=per, capacity=min(per.values()))
         cap["dm_max"] = dm_max
-        # beyond the study's range, for information: up to three times the paper's payload
-        ext = {}
-        for label, g in (("baseline", base), ("tuned", tuned)):
-            per = payload_capacity(params, cfg.plant, cfg.controller, gains=g, dm_max=3 * dm_max,
-                                   iters=cfg.capacity_iters, measurement=cfg.measurement,
-                                   counter=counter)
-            ext[label] = dict(per_trajectory=per, capacity=min(per.values()))
+        ext = {label: dict(per_trajectory=per, capacity=min(per.values()))
+               for label, per in zip(("baseline", "tuned"), found[2:])}
         cap["extended"] = dict(dm_max=3 * dm_max, **ext)
         cap["seconds"] = time.perf_counter() - t0
     ev["capacity"] = cap
