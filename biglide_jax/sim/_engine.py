@@ -25,7 +25,12 @@ same arrays as :func:`~biglide_jax.sim.run_stacked`, the adaptive diffrax path, 
    A stiff member (a boundary layer past the method's stability limit, the exact sign)
    never passes: at :math:`2h` it blows up or its criteria jump.
 2. **Refinement.** A member that fails the check is run again at :math:`h/2` and checked
-   against its :math:`h` result, and so on ``refinements`` times.
+   against its :math:`h` result, and so on ``refinements`` times. Not a member that
+   failed (left the workspace) at both steps: its failure time converges far more
+   slowly than the method's order (an unstable loop amplifies every error up to the
+   crossing), so it goes to the adaptive path at once. (Measured on a sweep's runs: at
+   2 ms none of those had failure times within 1e-5 s, median difference 9.7e-3 s,
+   shrinking 4-8x per halving; BENCHMARKS.md, log rows 56 and 60.)
 3. **Fallback.** A member still unverified, and every member of a batch that the fixed-step
    driver cannot run (sampled control, time series asked for) or that the check cannot
    verify, runs on the adaptive diffrax path (``solver``), the reference the tests compare
@@ -225,6 +230,11 @@ def _check(fine, coarse, contract: AccuracyContract):
     return ok, np.where(np.isfinite(ratio), ratio, np.inf)
 
 
+def _refinable(fine, coarse):
+    """Per member: whether a finer step may still verify it (not failed at both steps)."""
+    return ~((fine["failure"] != 0) & (coarse["failure"] != 0))
+
+
 def run_members(plants, controller, gains, trajectories, *, engine="fast",
                 start: str = "equilibrium", sample_rate=None,
                 solver: SolverConfig = SolverConfig(), n_save: int = 0, lanes: int = LANES,
@@ -266,8 +276,11 @@ def run_members(plants, controller, gains, trajectories, *, engine="fast",
     out["engine"] = np.where(ok, 0, -1).astype(np.int32)
     out["error"] = err.copy()
 
-    # Members not yet verified, and their last result (the coarse side of the next check).
-    pending = np.flatnonzero(~ok)
+    # Members not yet verified, and their last result (the coarse side of the next check);
+    # those that failed at both steps go to the adaptive path (module doc, 2.).
+    refine = ~ok & _refinable(fine, coarse)
+    adaptive = [np.flatnonzero(~ok & ~refine)]
+    pending = np.flatnonzero(refine)
     last = {k: v[pending] for k, v in fine.items()}
     for level in range(1, eng.refinements + 1):
         if pending.size == 0:
@@ -278,8 +291,11 @@ def run_members(plants, controller, gains, trajectories, *, engine="fast",
             out[k][pending[ok]] = finer[k][ok]
         out["engine"][pending[ok]] = level
         out["error"][pending] = err
-        last = {k: v[~ok] for k, v in finer.items()}
-        pending = pending[~ok]
+        refine = ~ok & _refinable(finer, last)
+        adaptive.append(pending[~ok & ~refine])
+        last = {k: v[refine] for k, v in finer.items()}
+        pending = pending[refine]
+    pending = np.sort(np.concatenate(adaptive + [pending]))
     if pending.size:
         p, g, t = (_take(a, pending) for a in args)
         ref = run_stacked(p, controller, g, t, start=start, solver=solver, lanes=lanes)
