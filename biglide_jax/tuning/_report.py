@@ -111,7 +111,7 @@ def write_report(path, problem: Problem, result: dict):
         + f", learning rate {cfg.lr:g} with a {cfg.schedule} schedule, "
         f"{cfg.steps} steps, started at pole placement (omega = {cfg.omega:g} rad/s); the result is the "
         f"{result['selected']}.",
-        f"- Gradient: {result['grad_mode']} mode ({'chosen by measurement' if cfg.grad_mode == 'auto' else 'as asked'}).",
+        f"- Gradient: {result['grad_mode']} mode ({'chosen by measurement' if cfg.grad_mode == 'auto' else 'as set by --grad-mode'}).",
         "",
         "### References of the normalisation",
         "",
