@@ -25,8 +25,9 @@ def add_parser(sub, parents):
                     help="add tuned controllers to the comparison (as NAME-tuned): a directory "
                          "written by `biglide tune`, or a directory of them (e.g. results/tune); "
                          "for each plant the tunes made on that plant are preferred")
-    # adaptive by default: on the fast engine the elastic-aware section's runs were measured
-    # slower than on the adaptive path (the compilations of each step size), see README
+    # adaptive by default: the whole study was measured slower on the fast engine (warm
+    # cache, 290 s against 269 s: many of its runs fail and go to the adaptive path after
+    # both fixed steps); BENCHMARKS.md, log row 61
     add_engine_options(sp, default="adaptive")
     add_format_option(sp)
     add_progress_option(sp)
