@@ -77,9 +77,10 @@ class TuneConfig:
     optimizer: str = "adam"
     b2: float = DEFAULT_B2  # second-moment decay of adam / adamw / adabelief
     schedule: str = "cosine"
-    # Reverse mode's cost does not grow with the number of gains. Over five controllers'
-    # tunes it was within 1.3x of forward mode's per step and up to 2.9x faster, while
-    # "auto" spends 12-30 s tracing and compiling the mode it then drops (log row 58).
+    # Reverse mode's cost does not grow with the number of gains: 1.4-1.7x faster than
+    # forward mode per step for smc-bs and cascade, 1.2x slower for ctc
+    # (tuning/bench_grad.py), while "auto" spends 12-30 s tracing and compiling the mode it
+    # then drops (BENCHMARKS.md, log row 58).
     grad_mode: str = "reverse"
     checkpoint_every: int = DEFAULT_CHECKPOINT_EVERY
     capacity_iters: int = 6
