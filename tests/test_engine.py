@@ -127,6 +127,22 @@ def test_a_member_does_not_depend_on_its_batch(smc_bs_elastic):
             np.testing.assert_array_equal(other[k][j], out[k][i], err_msg=f"member {i}, {k}")
 
 
+def test_an_adaptive_member_does_not_depend_on_its_place_in_a_call():
+    # XLA's CPU code for the vmapped adaptive solve rounds the batch's last SIMD vector
+    # differently (sim/_batch.py, TAIL_LANES): the same member first and last of 16, in
+    # calls of 16 lanes, must give the same numbers bit for bit (before the tail lanes, the
+    # last one sat in the last vector, and its IAE_x differed by 1e-10 relative).
+    ctrl = bj.make_controller("smc-bs", PARAMS)
+    g0 = ctrl.default_gains(10.0, T1.start)
+    plants = [bj.ElasticPlant(P06, 0.1 + 0.02 * i) for i in range(16)]
+    plants[-1] = plants[0]
+    args = (bj.stack(plants), ctrl, bj.stack([g0] * 16), bj.stack([T1] * 16))
+    out = bj.run_stacked(*args, lanes=16)
+    assert out["failure"][0] == 0
+    for k in ("iae", "isv", "failure", "t_end"):
+        np.testing.assert_array_equal(out[k][-1], out[k][0], err_msg=k)
+
+
 def test_adaptive_engine_is_the_adaptive_path():
     ctrl = bj.make_controller("ctc", PARAMS)
     g = ctrl.default_gains(10.0, T1.start)

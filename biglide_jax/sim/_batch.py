@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh
 
+from .._errors import ConfigError
 from ._closedloop import Rollout, SolverConfig, failure_reason, rollout
 from ._jit import filter_jit
 
@@ -92,18 +93,28 @@ def batch_mesh() -> Mesh:
 
 
 def _chunk_of(tree, lo, hi, size):
-    """Members lo..hi-1, padded to ``size`` with copies of member lo."""
-    def take(x):
-        part = x[lo:hi]
-        if hi - lo < size:
-            pad = jnp.broadcast_to(x[lo], (size - (hi - lo),) + x.shape[1:])
-            part = jnp.concatenate([part, pad])
-        return part
-
-    return jax.tree.map(take, tree)
+    """Members lo..hi-1 of the NumPy pytree ``tree``, padded to ``size`` with copies of
+    member lo. (On the host: a padding made with ``jnp`` would run on the default device,
+    queued behind that device's running call, and so hold every other device's call back
+    until it had finished.)"""
+    idx = np.concatenate([np.arange(lo, hi), np.full(size - (hi - lo), lo)])
+    return jax.tree.map(lambda x: x[idx], tree)
 
 
-LANES = 64  # members per device per call
+LANES = 64  # lanes per device per call
+# The last lanes of every call, never given a member. XLA's CPU code for the vmapped
+# adaptive solve with the array state computes the batch's last SIMD vector with other
+# rounding than the rest (4 lanes at 256-bit vectors, 8 at 512-bit; measured on identical
+# members, whose criteria then differ by up to 3e-4 once the adaptive steps amplify it:
+# BENCHMARKS.md, log row 65), so a member's result would depend on where in its call it
+# sat. They hold copies of the call's first member.
+TAIL_LANES = 8
+
+
+def members_per_call(lanes: int) -> int:
+    """How many members a call of ``lanes`` lanes carries: all but :data:`TAIL_LANES`
+    (at least one; a call of one lane runs its member unvmapped)."""
+    return lanes - min(TAIL_LANES, lanes - 1)
 
 
 def run_stacked(plants, controller, gains, trajectories, *, lanes: int = LANES,
@@ -111,11 +122,13 @@ def run_stacked(plants, controller, gains, trajectories, *, lanes: int = LANES,
                 n_save: int = 0, progress=None) -> dict:
     """Run already stacked members (every leaf has the same leading length).
 
-    Every call is ``lanes`` members per device, the last padded: XLA's CPU code for a
-    vmapped solve rounds differently for different batch shapes, and lightly damped
-    closed loops amplify that to 1e-4 in the criteria, so a fixed shape per device is
-    what makes a member's result independent of the batch it is in, of the chunking and
-    of the number of devices (64 lanes also measured fastest on this CPU: 700 rollouts/s
+    Every call is ``lanes`` lanes per device, of which :func:`members_per_call` hold
+    members (the last call padded) and the rest copies: XLA's CPU code for a vmapped
+    solve rounds differently for different batch shapes and in the batch's last SIMD
+    vector, and lightly damped closed loops amplify that to 1e-4 in the criteria, so a
+    fixed shape per device with no member in its last vector is what makes a member's
+    result independent of the batch it is in, of its place there, of the chunking and of
+    the number of devices (64 lanes also measured fastest on this CPU: 700 rollouts/s
     against 480 for 16 and 560 for 256).
 
     Returns numpy arrays keyed ``iae``, ``isv``, ``failure``, ``t_end`` (and the time
@@ -124,19 +137,24 @@ def run_stacked(plants, controller, gains, trajectories, *, lanes: int = LANES,
     n = batch_size(plants)
     if batch_size(gains) != n or batch_size(trajectories) != n:
         raise ValueError("plants, gains and trajectories must have one entry per member")
+    if not (isinstance(lanes, (int, np.integer)) and lanes >= 1):
+        raise ConfigError(f"lanes = {lanes!r} must be a positive integer")
+    plants, gains, trajectories = (jax.tree.map(np.asarray, t) for t in (plants, gains, trajectories))
     devices = list(batch_mesh().devices.flat)
-    size = lanes * len(devices)
+    per_call = members_per_call(lanes)
+    size = per_call * len(devices)
     keys = METRIC_KEYS + (SERIES_KEYS if n_save > 0 else ())
     parts = {k: [] for k in keys}
     local_ctrl = {d: jax.device_put(controller, d) for d in devices}
     for lo in range(0, n, size):
         pending = []
         for j, dev in enumerate(devices):
-            a, b = lo + j * lanes, min(lo + (j + 1) * lanes, n)
+            a, b = lo + j * per_call, min(lo + (j + 1) * per_call, n)
             if a >= b:
                 break
             # One shard per device, dispatched asynchronously: the devices run together.
-            args = [jax.device_put(_chunk_of(t, a, b, lanes), dev) for t in (plants, gains, trajectories)]
+            args = [jax.device_put(_chunk_of(t, a, b, lanes), dev)
+                    for t in (plants, gains, trajectories)]
             pending.append((b - a, vmapped_rollout(args[0], local_ctrl[dev], args[1], args[2],
                                                    start=start, sample_rate=sample_rate,
                                                    solver=solver, n_save=n_save)))

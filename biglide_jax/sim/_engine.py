@@ -297,6 +297,10 @@ def run_members(plants, controller, gains, trajectories, *, engine="fast",
         pending = pending[refine]
     pending = np.sort(np.concatenate(adaptive + [pending]))
     if pending.size:
+        # In order of their fixed-step failure times: a vmapped adaptive call steps until
+        # its last member has stopped, so members that stop together share calls. (The
+        # order changes no member's numbers: run_stacked's lanes are independent.)
+        pending = pending[np.argsort(out["t_end"][pending], kind="stable")]
         p, g, t = (_take(a, pending) for a in args)
         ref = run_stacked(p, controller, g, t, start=start, solver=solver, lanes=lanes)
         for k in METRIC_KEYS:
