@@ -41,8 +41,9 @@ def add_parser(sub, parents):
     add_plant_options(sp, friction=False)
     add_sign_option(sp)
     sp.add_argument("--lanes", type=int, default=64,
-                    help="adaptive path: rollouts per device per vmapped call (default 64; results are "
-                         "identical for any number of devices at the same --lanes)")
+                    help="adaptive path: lanes per device per vmapped call, all but the last 8 of them "
+                         "rollouts (default 64; results are identical for any number of devices at "
+                         "the same --lanes)")
     sp.add_argument("--skip-invalid", action="store_true", help="evaluate the valid rows, mark the others")
     add_engine_options(sp)
     add_progress_option(sp)

@@ -23,6 +23,9 @@ Two choices, made once here for every program the library compiles:
   time as wall time, 3.8 s for 3.8 s; log row 54). The drivers raise no runtime errors
   (diffrax and optimistix run with ``throw=False``; failures are flags), so they need no
   wait.
+
+Their traces are kept between runs too, beside JAX's compilation cache
+(:mod:`biglide_jax.sim._traced`).
 """
 
 from __future__ import annotations
@@ -31,6 +34,8 @@ import functools
 
 import equinox as eqx
 import jax
+
+from ._traced import Store, eligible
 
 # The default options of XLA's compiler for the library's programs (module docstring).
 REGION_COPIES = (("xla_cpu_copy_insertion_use_region_analysis", True),)
@@ -81,10 +86,17 @@ def filter_jit(fn, *, compiler_options: tuple | None = REGION_COPIES):
         return fn(*args, **kwargs)
 
     program = jit(run, compiler_options=compiler_options, static_argnums=(0, 1))
+    store = Store(fn, lambda: accepted_options(compiler_options) if compiler_options else None) \
+        if eligible(fn) else None
 
     @functools.wraps(fn)
     def call(*args, **kwargs):
-        return program(*_split(args, kwargs))
+        split = _split(args, kwargs)
+        if store is not None:  # a program traced by an earlier run (sim/_traced.py)
+            out = store.run(*split, _TRACED)
+            if out is not None:
+                return out
+        return program(*split)
 
     call.lower = lambda *args, **kwargs: program.lower(*_split(args, kwargs))
     return call

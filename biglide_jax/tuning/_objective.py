@@ -63,6 +63,7 @@ import numpy as np
 from ..sim._batch import criteria_rows, run_batch, stack
 from ..sim._closedloop import SolverConfig, rollout
 from ..sim._jit import filter_jit, jit
+from ..sim._traced import Constant
 from ..controllers import DEFAULT_OMEGA, make_controller
 from .._errors import ConfigError
 from .._failure import FLAG_HIGH, FLAG_LOW, FLAG_STROKE
@@ -260,43 +261,28 @@ class Objective:
 
     # ------------------------------------------------------------------ compiled parts
     def _build(self):
-        ctrl, w, P, T = self.ctrl, self.iae_weight, self.fail_penalty, self.horizon
-        rho = self.survival_weight
-        fwd_solver = dataclasses.replace(self.solver, differentiation="forward")
-        rev_solver = dataclasses.replace(self.solver, differentiation="reverse")
-
-        def cost(gains, plant, traj, s_iae, s_isv, solver):
-            r = rollout(plant, ctrl, gains, traj, solver=solver)
-            iae, isv = jnp.sum(r.iae), jnp.sum(r.isv)
-            ok = r.failure == 0
-            stable_cost = w * iae / s_iae + (1.0 - w) * isv / s_isv
-            stable_cost = jnp.where(jnp.isfinite(stable_cost), stable_cost, 0.0)
-            t_star = jnp.clip(failure_time(plant, r), 0.0, T)
-            fail_cost = P * (1.0 + rho * (1.0 - t_star / T))
-            J = jnp.where(ok, stable_cost, fail_cost)
-            return J, dict(iae=iae, isv=isv, failure=r.failure, t_end=r.t_end)
-
-        def from_raw(solver):
-            def f(raw, eps, plant, traj, s_iae, s_isv):
-                return cost(self.param.gains(raw, eps), plant, traj, s_iae, s_isv, solver)
-            return f
-
-        axes = (None, None, 0, 0, 0, 0)
-        # The forward batches compile without XLA's region-based copy insertion, the
-        # gradients with it (sim/_jit.py): objective 35 against 39 ms, forward-mode
-        # gradient 165-175 against 215-220 ms, reverse level (BENCHMARKS.md, log row 62).
-        self._value = filter_jit(jax.vmap(from_raw(fwd_solver), in_axes=axes), compiler_options=None)
-        self._value_gains = filter_jit(jax.vmap(
-            lambda g, plant, traj, a, b: cost(g, plant, traj, a, b, fwd_solver)), compiler_options=None)
-        self._jac_fwd = filter_jit(jax.vmap(_jac_with_primal(from_raw(fwd_solver)), in_axes=axes))
-        self._grad_rev = filter_jit(jax.vmap(jax.value_and_grad(from_raw(rev_solver), has_aux=True),
-                                                 in_axes=axes))
+        self._spec = _CostSpec(self.iae_weight, self.fail_penalty, self.horizon, self.survival_weight)
+        self._param_arg = Constant(self.param)  # hashed and keyed by its content (sim/_traced.py)
+        self._fwd_solver = dataclasses.replace(self.solver, differentiation="forward")
+        self._rev_solver = dataclasses.replace(self.solver, differentiation="reverse")
 
         def agg(J):
             return aggregate(J, self.aggregation, temperature=self.temperature, alpha=self.cvar_alpha)
 
         self._agg = jit(agg)
         self._agg_grad = jit(jax.value_and_grad(agg))
+
+    def _value(self, raw, eps, *args):
+        return _VALUES(self._spec, self.ctrl, self._param_arg, raw, eps, *args, self._fwd_solver)
+
+    def _value_gains(self, gains, *args):
+        return _VALUES_OF_GAINS(self._spec, self.ctrl, gains, *args, self._fwd_solver)
+
+    def _jac_fwd(self, raw, eps, *args):
+        return _JACOBIANS(self._spec, self.ctrl, self._param_arg, raw, eps, *args, self._fwd_solver)
+
+    def _grad_rev(self, raw, eps, *args):
+        return _GRADIENTS(self._spec, self.ctrl, self._param_arg, raw, eps, *args, self._rev_solver)
 
     @staticmethod
     def _eps(eps):
@@ -369,6 +355,71 @@ class Objective:
                         solver=solver or dataclasses.replace(self.solver, differentiation="reverse"))
         self.rollouts += self.n
         return criteria_rows(out)
+
+
+@dataclasses.dataclass(frozen=True)
+class _CostSpec:
+    """The constants of a scenario's cost (module doc): IAE weight ``w``, failure penalty
+    ``P``, horizon ``T`` (s), survival weight ``rho``."""
+
+    iae_weight: float
+    fail_penalty: float
+    horizon: float
+    survival_weight: float
+
+
+def _scenario_cost(spec: _CostSpec, ctrl, gains, plant, traj, s_iae, s_isv, solver):
+    """One scenario's cost ``J_s`` and its criteria (module doc)."""
+    w, P, T, rho = spec.iae_weight, spec.fail_penalty, spec.horizon, spec.survival_weight
+    r = rollout(plant, ctrl, gains, traj, solver=solver)
+    iae, isv = jnp.sum(r.iae), jnp.sum(r.isv)
+    ok = r.failure == 0
+    stable_cost = w * iae / s_iae + (1.0 - w) * isv / s_isv
+    stable_cost = jnp.where(jnp.isfinite(stable_cost), stable_cost, 0.0)
+    t_star = jnp.clip(failure_time(plant, r), 0.0, T)
+    fail_cost = P * (1.0 + rho * (1.0 - t_star / T))
+    J = jnp.where(ok, stable_cost, fail_cost)
+    return J, dict(iae=iae, isv=isv, failure=r.failure, t_end=r.t_end)
+
+
+def _raw_cost(spec, ctrl, param):
+    """The cost as a function of the raw parameters (``param`` a :class:`Constant`)."""
+    def f(raw, eps, plant, traj, s_iae, s_isv, solver):
+        return _scenario_cost(spec, ctrl, param.value.gains(raw, eps), plant, traj, s_iae, s_isv, solver)
+    return f
+
+
+_SCENARIOS = (None, None, 0, 0, 0, 0, None)  # raw and eps shared; plant, trajectory, scales each
+
+
+def _scenario_values(spec, ctrl, param, raw, eps, plants, trajs, s_iae, s_isv, solver):
+    return jax.vmap(_raw_cost(spec, ctrl, param), in_axes=_SCENARIOS)(
+        raw, eps, plants, trajs, s_iae, s_isv, solver)
+
+
+def _scenario_values_of_gains(spec, ctrl, gains, plants, trajs, s_iae, s_isv, solver):
+    return jax.vmap(lambda g, plant, traj, a, b: _scenario_cost(spec, ctrl, g, plant, traj, a, b, solver))(
+        gains, plants, trajs, s_iae, s_isv)
+
+
+def _scenario_jacobians(spec, ctrl, param, raw, eps, plants, trajs, s_iae, s_isv, solver):
+    return jax.vmap(_jac_with_primal(_raw_cost(spec, ctrl, param)), in_axes=_SCENARIOS)(
+        raw, eps, plants, trajs, s_iae, s_isv, solver)
+
+
+def _scenario_gradients(spec, ctrl, param, raw, eps, plants, trajs, s_iae, s_isv, solver):
+    return jax.vmap(jax.value_and_grad(_raw_cost(spec, ctrl, param), has_aux=True), in_axes=_SCENARIOS)(
+        raw, eps, plants, trajs, s_iae, s_isv, solver)
+
+
+# Module-level programs (their traces kept between runs, sim/_traced.py). The forward
+# batches compile without XLA's region-based copy insertion, the gradients with it
+# (sim/_jit.py): objective 35 against 39 ms, forward-mode gradient 165-175 against
+# 215-220 ms, reverse level (BENCHMARKS.md, log row 62).
+_VALUES = filter_jit(_scenario_values, compiler_options=None)
+_VALUES_OF_GAINS = filter_jit(_scenario_values_of_gains, compiler_options=None)
+_JACOBIANS = filter_jit(_scenario_jacobians)
+_GRADIENTS = filter_jit(_scenario_gradients)
 
 
 def _jac_with_primal(f):
