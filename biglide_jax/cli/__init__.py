@@ -13,6 +13,7 @@ import argparse
 import os
 import sys
 
+import equinox._errors as _eqx_errors
 import jax
 
 # JAX has no public test of whether its backends have started (XLA_FLAGS is read then)
@@ -75,10 +76,27 @@ def use_compilation_cache():
     jax.config.update("jax_compilation_cache_dir", setting or default_cache_dir())
 
 
+def skip_runtime_checks():
+    """Leave out equinox's run-time checks of diffrax's arguments (``EQX_ON_ERROR=off``)
+    unless the user set ``EQX_ON_ERROR``.
+
+    Where an argument is traced (the sample times of a saved series, the start of a
+    sampled control interval) diffrax checks it at run time by a host callback, and a
+    program with a callback is kept neither in JAX's compilation cache nor in the
+    traced-program store (``sim/_traced.py``): a warm ``biglide reproduce`` compiled and
+    traced 14 such programs again (BENCHMARKS.md, log row 66). The command's arguments
+    are valid by construction (increasing sample times within the horizon, intervals
+    forward in time); a passed check returns its argument unchanged, so no number
+    changes. The library itself leaves the setting to its user."""
+    if "EQX_ON_ERROR" not in os.environ and hasattr(_eqx_errors, "EQX_ON_ERROR"):
+        _eqx_errors.EQX_ON_ERROR = "off"
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     use_all_cores()
     use_compilation_cache()
+    skip_runtime_checks()
     try:
         return args.func(args)
     except BiglideError as err:
