@@ -69,7 +69,8 @@ class UserPart:
 
 def _key(*args, **kwargs):
     treedef, static, traced = _jit._split(args, kwargs)
-    return _traced.program_key(_traced.store_dir, None, treedef, static, traced, _jit._TRACED)
+    return _traced.program_key(_traced.store_dir, None, treedef, static, _traced.avals_of(traced),
+                               _jit._TRACED)
 
 
 def test_keys_are_made_only_where_complete():

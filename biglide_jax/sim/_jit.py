@@ -35,7 +35,7 @@ import functools
 import equinox as eqx
 import jax
 
-from ._traced import Store, eligible
+from ._traced import Store, eligible, join
 
 # The default options of XLA's compiler for the library's programs (module docstring).
 REGION_COPIES = (("xla_cpu_copy_insertion_use_region_analysis", True),)
@@ -80,9 +80,7 @@ def filter_jit(fn, *, compiler_options: tuple | None = REGION_COPIES):
     ``.lower(*args, **kwargs)`` lowers it."""
 
     def run(treedef, static, traced):
-        it = iter(traced)
-        leaves = [next(it) if v is _TRACED else v for v in static]
-        args, kwargs = jax.tree.unflatten(treedef, leaves)
+        args, kwargs = join(treedef, static, traced, _TRACED)
         return fn(*args, **kwargs)
 
     program = jit(run, compiler_options=compiler_options, static_argnums=(0, 1))

@@ -168,13 +168,24 @@ def _describe_tree(treedef) -> str | None:
     return f"{kind.__module__}.{kind.__qualname__}[{aux_text}]({','.join(parts)})"
 
 
-def program_key(fn, options, treedef, static, traced, marker) -> str | None:
+def avals_of(traced) -> tuple:
+    """The shape, dtype and weak type of each traced leaf."""
+    return tuple((tuple(x.shape), str(x.dtype), bool(getattr(x, "weak_type", False))) for x in traced)
+
+
+def join(treedef, static, traced, marker):
+    """The arguments ``(args, kwargs)`` again from :func:`~biglide_jax.sim._jit.filter_jit`'s
+    split: the traced leaves put back at their markers among the static ones."""
+    it = iter(traced)
+    return jax.tree.unflatten(treedef, [next(it) if v is marker else v for v in static])
+
+
+def program_key(fn, options, treedef, static, avals, marker) -> str | None:
     """The key of one program (module doc), or None where it cannot be complete."""
     tree = _describe_tree(treedef)
     leaves = [("<traced>" if v is marker else _describe(v)) for v in static]
     if tree is None or any(text is None for text in leaves):
         return None
-    avals = [(tuple(x.shape), str(x.dtype), bool(getattr(x, "weak_type", False))) for x in traced]
     h = hashlib.sha256(_fingerprint().encode())
     for part in (f"{fn.__module__}.{fn.__qualname__}", repr(options), tree, "|".join(leaves), repr(avals)):
         h.update(b"\0" + part.encode())
@@ -197,8 +208,7 @@ class Store:
         directory = store_dir()
         if directory is None or any(isinstance(x, jax.core.Tracer) for x in traced):
             return None
-        avals = tuple((tuple(x.shape), str(x.dtype), bool(getattr(x, "weak_type", False)))
-                      for x in traced)
+        avals = avals_of(traced)
         mem_key = (treedef, static, avals)
         try:
             program = self._programs.get(mem_key, False)
@@ -206,15 +216,15 @@ class Store:
             return None
         if program is False:
             program = self._programs[mem_key] = self._load_or_export(
-                directory, treedef, static, traced, marker)
+                directory, treedef, static, traced, avals, marker)
         if program is None:
             return None
         call, out_tree = program
         return jax.tree.unflatten(out_tree, call(*traced))
 
-    def _load_or_export(self, directory, treedef, static, traced, marker):
+    def _load_or_export(self, directory, treedef, static, traced, avals, marker):
         options = self.compile_options() if callable(self.compile_options) else self.compile_options
-        key = program_key(self.fn, sorted((options or {}).items()), treedef, static, traced, marker)
+        key = program_key(self.fn, sorted((options or {}).items()), treedef, static, avals, marker)
         if key is None:
             return None
         path = directory / f"{key}.exported"
@@ -234,8 +244,7 @@ class Store:
         fn, out = self.fn, {}
 
         def flat(*leaves):
-            it = iter(leaves)
-            args, kwargs = jax.tree.unflatten(treedef, [next(it) if v is marker else v for v in static])
+            args, kwargs = join(treedef, static, leaves, marker)
             leaves_out, out["tree"] = jax.tree.flatten(fn(*args, **kwargs))
             return leaves_out
 
