@@ -55,6 +55,11 @@ def accepted_options(options: tuple) -> dict:
     return accepted
 
 
+def xla_options(compiler_options: tuple | None) -> dict | None:
+    """The options ``jax.jit`` is given for ``compiler_options`` (None: XLA's defaults)."""
+    return accepted_options(compiler_options) if compiler_options else None
+
+
 def jit(fn, *, compiler_options: tuple | None = REGION_COPIES, **jit_kwargs):
     """``jax.jit(fn, **jit_kwargs)`` compiled with the accepted part of
     ``compiler_options`` (``(name, value)`` pairs; ``None``: XLA's defaults). The program
@@ -62,8 +67,7 @@ def jit(fn, *, compiler_options: tuple | None = REGION_COPIES, **jit_kwargs):
 
     @functools.cache
     def compiled():
-        options = accepted_options(compiler_options) if compiler_options else None
-        return jax.jit(fn, compiler_options=options, **jit_kwargs)
+        return jax.jit(fn, compiler_options=xla_options(compiler_options), **jit_kwargs)
 
     @functools.wraps(fn)
     def call(*args, **kwargs):
@@ -84,8 +88,7 @@ def filter_jit(fn, *, compiler_options: tuple | None = REGION_COPIES):
         return fn(*args, **kwargs)
 
     program = jit(run, compiler_options=compiler_options, static_argnums=(0, 1))
-    store = Store(fn, lambda: accepted_options(compiler_options) if compiler_options else None) \
-        if eligible(fn) else None
+    store = Store(fn, functools.partial(xla_options, compiler_options)) if eligible(fn) else None
 
     @functools.wraps(fn)
     def call(*args, **kwargs):

@@ -392,9 +392,13 @@ def _raw_cost(spec, ctrl, param):
 _SCENARIOS = (None, None, 0, 0, 0, 0, None)  # raw and eps shared; plant, trajectory, scales each
 
 
-def _scenario_values(spec, ctrl, param, raw, eps, plants, trajs, s_iae, s_isv, solver):
-    return jax.vmap(_raw_cost(spec, ctrl, param), in_axes=_SCENARIOS)(
-        raw, eps, plants, trajs, s_iae, s_isv, solver)
+def _over_scenarios(f, raw, eps, plants, trajs, s_iae, s_isv, solver):
+    """``f(raw, eps, plant, traj, s_iae, s_isv, solver)`` for every scenario."""
+    return jax.vmap(f, in_axes=_SCENARIOS)(raw, eps, plants, trajs, s_iae, s_isv, solver)
+
+
+def _scenario_values(spec, ctrl, param, *args):
+    return _over_scenarios(_raw_cost(spec, ctrl, param), *args)
 
 
 def _scenario_values_of_gains(spec, ctrl, gains, plants, trajs, s_iae, s_isv, solver):
@@ -402,14 +406,12 @@ def _scenario_values_of_gains(spec, ctrl, gains, plants, trajs, s_iae, s_isv, so
         gains, plants, trajs, s_iae, s_isv)
 
 
-def _scenario_jacobians(spec, ctrl, param, raw, eps, plants, trajs, s_iae, s_isv, solver):
-    return jax.vmap(_jac_with_primal(_raw_cost(spec, ctrl, param)), in_axes=_SCENARIOS)(
-        raw, eps, plants, trajs, s_iae, s_isv, solver)
+def _scenario_jacobians(spec, ctrl, param, *args):
+    return _over_scenarios(_jac_with_primal(_raw_cost(spec, ctrl, param)), *args)
 
 
-def _scenario_gradients(spec, ctrl, param, raw, eps, plants, trajs, s_iae, s_isv, solver):
-    return jax.vmap(jax.value_and_grad(_raw_cost(spec, ctrl, param), has_aux=True), in_axes=_SCENARIOS)(
-        raw, eps, plants, trajs, s_iae, s_isv, solver)
+def _scenario_gradients(spec, ctrl, param, *args):
+    return _over_scenarios(jax.value_and_grad(_raw_cost(spec, ctrl, param), has_aux=True), *args)
 
 
 # Module-level programs (their traces kept between runs, sim/_traced.py). The forward
