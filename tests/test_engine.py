@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 import biglide_jax as bj
-from biglide_jax.sim._engine import AccuracyContract, Engine, _check, run_members
+from biglide_jax.sim._engine import AccuracyContract, Engine, run_members, step_doubling_check
 
 PARAMS = bj.paper_params()
 # at joint damping ratio 0.6 smc-bs tracks T1-T4 on the elastic plant (at the default 0.3
@@ -161,13 +161,36 @@ def test_check_accepts_within_the_contract_only():
     other["iae"][1, 0] *= 1 + 2e-3  # past rtol
     other["isv"][2, 1] *= 1 + 5e-4  # within
     other["failure"][3] = 1  # a failure on one side only
-    ok, ratio = _check(base, other, CONTRACT)
+    ok, ratio = step_doubling_check(base, other, CONTRACT)
     assert ok.tolist() == [True, False, True, False]
     assert ratio[0] == 0.0
     assert ratio[1] == pytest.approx(2e-6 / (1e-3 * 1e-3 + CONTRACT.iae_floor))
     nan = {k: v.copy() for k, v in base.items()}
     nan["isv"][0, 0] = np.nan
-    assert not _check(nan, base, CONTRACT)[0][0]
+    assert not step_doubling_check(nan, base, CONTRACT)[0][0]
+
+
+def test_a_contract_without_failed_criteria_judges_failed_members_by_their_time():
+    # Two members failed at both steps: criteria 10 % apart, failure times 0.05 s apart.
+    fine = dict(iae=np.array([[1e-3, 2e-3]] * 2), isv=np.array([[10.0, 20.0]] * 2),
+                failure=np.array([4, 4], np.int32), t_end=np.array([0.60, 0.60]))
+    coarse = dict(iae=fine["iae"] * 1.1, isv=fine["isv"] * 1.1, failure=np.array([4, 2], np.int32),
+                  t_end=np.array([0.65, 0.65]))
+    strict = step_doubling_check(fine, coarse, CONTRACT)[0]
+    loose = AccuracyContract(t_tol=0.1, failed_criteria=False)
+    ok, ratio = step_doubling_check(fine, coarse, loose)
+    assert strict.tolist() == [False, False]
+    assert ok.tolist() == [True, False]  # the second changed its failure bits
+    assert ratio[0] == pytest.approx(0.5)
+    # a member stable at both steps is still held to its criteria
+    stable = {k: v.copy() for k, v in fine.items()}
+    stable["failure"][:] = 0
+    stable_c = {k: v.copy() for k, v in coarse.items()}
+    stable_c["failure"][:] = 0
+    stable_c["t_end"][:] = stable["t_end"]
+    assert step_doubling_check(stable, stable_c, loose)[0].tolist() == [False, False]
+    with pytest.raises(bj.ConfigError):
+        AccuracyContract(failed_criteria="no")
 
 
 @pytest.mark.parametrize("bad", [dict(kind="fastest"), dict(dt=-1e-3), dict(dt=float("nan")),

@@ -241,6 +241,76 @@ def test_reverse_gradient_matches_finite_differences(problem):
     assert problem.objective.nonfinite_grad_entries == 0
 
 
+def test_fast_gradient_agrees_with_the_adaptive_one(problem):
+    # Stable scenarios on the rigid plant: the fast engine's costs are verified (engine
+    # code 0) and within the contract of the adaptive ones; its gradient (continuous
+    # adjoint at 1 ms) within a few per cent (the adaptive one is checked against finite
+    # differences above).
+    obj, eps = problem.objective, problem.eps_at(0)
+    raw = problem.raw0 + np.array([[0.3, -0.2, 0.4], [-0.1, 0.2, -0.3]])
+    before = obj.fallbacks
+    v, g, J, aux = obj.value_and_grad(raw, eps, "reverse", fast=True)
+    va, ga, Ja, auxa = obj.value_and_grad(raw, eps, "reverse", fast=False)
+    assert aux["engine"].tolist() == [0, 0] and auxa["engine"].tolist() == [-1, -1]
+    assert obj.fallbacks == before
+    np.testing.assert_allclose(J, Ja, rtol=1e-3)
+    assert np.linalg.norm(g - ga) <= 0.05 * np.linalg.norm(ga)
+
+
+def test_fast_gradient_recomputes_what_it_cannot_verify(problem):
+    # A contract no fixed step meets (rtol 0, no floors): every scenario is recomputed on
+    # the adaptive path, and the result is the adaptive one to the last bit.
+    import dataclasses
+    obj, eps = problem.objective, problem.eps_at(0)
+    raw = problem.raw0 + np.array([[0.2, 0.1, -0.2], [0.1, -0.3, 0.2]])
+    engine = obj.engine
+    try:
+        obj.engine = dataclasses.replace(engine, contract=bj.AccuracyContract(
+            rtol=0.0, iae_floor=0.0, isv_floor=0.0, t_tol=0.0, failed_criteria=False))
+        before = obj.fallbacks
+        v, g, J, aux = obj.value_and_grad(raw, eps, "reverse", fast=True)
+        assert obj.fallbacks - before == obj.n
+    finally:
+        obj.engine = engine
+    va, ga, Ja, auxa = obj.value_and_grad(raw, eps, "reverse", fast=False)
+    assert aux["engine"].tolist() == [-1, -1]
+    np.testing.assert_array_equal(g, ga)
+    np.testing.assert_array_equal(J, Ja)
+
+
+def test_batched_values_equal_single_ones(problem):
+    # CMA-ES and random search evaluate their candidates in batches: a candidate's value
+    # must not depend on the batch it is in.
+    obj, eps = problem.objective, problem.eps_at(0)
+    rng = np.random.default_rng(3)
+    raws = np.stack([problem.raw0] + [problem.raw0 + rng.normal(scale=0.3, size=np.shape(problem.raw0))
+                                      for _ in range(4)])
+    vals, J, aux = obj.values(raws, eps)
+    assert J.shape == (5, obj.n) and aux["engine"].shape == (5, obj.n)
+    for k in (0, 3):
+        v, Jk, _ = obj.value(raws[k], eps)
+        assert v == vals[k]
+        np.testing.assert_array_equal(Jk, J[k])
+    # and the engine's values agree with the adaptive path's within the contract
+    _, Ja, _ = problem.objective.value_and_grad(raws[1], eps, "reverse", fast=False)[1:]
+    np.testing.assert_allclose(J[1], Ja, rtol=1e-3)
+
+
+def test_the_tuners_contract_holds_a_failed_scenario_to_its_cost():
+    from biglide_jax.tuning._objective import tuner_engine
+    eng = tuner_engine("fast", 2.0, 0.01)
+    # J = P (1 + rho (1 - t/T)) moves by P rho dt / T: dt = rtol T / rho keeps it in rtol
+    assert eng.contract.t_tol == pytest.approx(1e-3 * 2.0 / 0.01)
+    assert not eng.contract.failed_criteria
+    assert tuner_engine("fast", 2.0, 0.0).contract.t_tol == 2.0
+    with pytest.raises(bj.ConfigError):
+        tu.TuneConfig(engine="adaptive", gradient="fast").check()
+    with pytest.raises(bj.ConfigError):
+        tu.TuneConfig(gradient="exact").check()
+    with pytest.raises(bj.ConfigError):
+        tu.TuneConfig(engine_dt=0.0).check()
+
+
 @pytest.fixture(scope="module")
 def elastic_problem():
     cfg = tu.TuneConfig(controller="ctc", plant="elastic", scenarios=(("T2", 0.3),), steps=3,

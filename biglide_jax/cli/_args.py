@@ -144,16 +144,16 @@ def add_solver_options(sp):
     sp.add_argument("--dt", type=number, help="fixed step (s) instead of adaptive steps")
 
 
-def add_engine_options(sp, default: str = "fast"):
+def add_engine_options(sp, default: str = "fast", dt: float = Engine.dt):
     """``--engine``, ``--engine-dt``: the fast engine (fixed steps checked per member) or
-    the adaptive path."""
+    the adaptive path; ``dt`` the default base step."""
     sp.add_argument("--engine", default=default, choices=list(ENGINES),
                     help="fast: fixed Runge-Kutta steps, each run checked by step doubling against "
                          "the accuracy contract (criteria within 1e-3) and re-run at half the step, "
                          "then on the adaptive path, when it misses it; adaptive: every run on the "
                          f"adaptive path (default {default})")
-    sp.add_argument("--engine-dt", type=number, default=Engine.dt, metavar="S",
-                    help=f"the fast engine's base step (default {Engine.dt:g} s)")
+    sp.add_argument("--engine-dt", type=number, default=dt, metavar="S",
+                    help=f"the fast engine's base step (default {dt:g} s)")
 
 
 def engine_arg(args) -> Engine:

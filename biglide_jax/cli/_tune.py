@@ -15,11 +15,12 @@ from ..tuning import (
     NORMALISATIONS, OPTIMIZERS, SCHEDULES, TuneConfig, parse_scenarios, run_tune,
 )
 from ..tuning._objective import (
-    DEFAULT_CVAR_ALPHA, DEFAULT_FAIL_PENALTY, DEFAULT_IAE_WEIGHT, DEFAULT_TEMPERATURE,
+    DEFAULT_CVAR_ALPHA, DEFAULT_FAIL_PENALTY, DEFAULT_IAE_WEIGHT, DEFAULT_TEMPERATURE, TUNE_ENGINE,
 )
+from ..tuning._config import GRADIENTS
 from ..tuning._param import DEFAULT_EPS_FLOOR, DEFAULT_SWITCHING_MAX
 from ._args import (
-    add_controller_option, add_format_option, add_json_option, add_plant_options, add_progress_option,
+    add_controller_option, add_engine_options, add_format_option, add_json_option, add_plant_options, add_progress_option,
     json_line, load_params_arg, number,
 )
 
@@ -75,8 +76,17 @@ def add_parser(sub, parents):
     sp.add_argument("--schedule", default="cosine", choices=list(SCHEDULES),
                     help="learning-rate schedule (default cosine decay to 10 %%)")
     sp.add_argument("--grad-mode", default="reverse", choices=list(GRAD_MODES),
-                    help="reverse (default: its cost does not grow with the number of gains), "
-                         "forward, or auto: time both once (12-30 s more) and use the faster")
+                    help="how the adaptive gradient is taken (every step; with --gradient fast "
+                         "the steps before any scenario is stable and the scenarios it cannot "
+                         "verify): reverse (default: its cost does "
+                         "not grow with the number of gains), forward, or auto: time both once "
+                         "(12-30 s more) and use the faster")
+    add_engine_options(sp, dt=TUNE_ENGINE.dt)
+    sp.add_argument("--gradient", default="adaptive", choices=list(GRADIENTS),
+                    help="the steps' gradients: adaptive (default; diffrax, --grad-mode) or fast "
+                         "(fixed steps of --engine-dt, the continuous adjoint, each scenario's "
+                         "value checked at half the step and recomputed adaptive when it misses; "
+                         "adaptive while every scenario fails)")
     sp.add_argument("--checkpoint-every", type=int, default=DEFAULT_CHECKPOINT_EVERY, metavar="N",
                     help=f"checkpoint interval in steps (default {DEFAULT_CHECKPOINT_EVERY})")
     sp.add_argument("--fresh", action="store_true", help="ignore an existing checkpoint in DIR")
@@ -102,7 +112,8 @@ def config_from_args(args, params) -> TuneConfig:
         omega_max=args.omega_max, strict=args.strict, tune_eps=args.tune_eps, eps=args.eps,
         eps_floor=args.eps_floor, eps_final=args.eps_anneal, switching_max=args.switching_max,
         steps=args.steps, lr=args.lr, optimizer=args.optimizer, b2=args.b2, schedule=args.schedule,
-        grad_mode=args.grad_mode, checkpoint_every=args.checkpoint_every,
+        grad_mode=args.grad_mode, engine=args.engine, engine_dt=args.engine_dt, gradient=args.gradient,
+        checkpoint_every=args.checkpoint_every,
         capacity_iters=args.capacity_iters, exact_eval=not args.no_exact, compare=not args.no_compare,
     ).check()
 

@@ -78,18 +78,27 @@ class AccuracyContract:
     ``iae_floor`` (m s) and ``isv_floor`` (N^2 s) are the absolute floors: an IAE under
     1e-7 m s is solver noise next to the 1e-5-1e-3 m s of tracking runs, and the ISV of
     any run that moves the robot is above 1e-2 N^2 s.
+
+    ``failed_criteria`` False is for a caller that reports nothing of a failed member but
+    its failure and failure time (the tuner, whose cost of a failed scenario is a function
+    of the failure time alone): a member that failed at both steps with the same bits is
+    then judged on its failure times only, to ``t_tol``.
     """
 
     rtol: float = 1e-3
     iae_floor: float = 1e-7
     isv_floor: float = 1e-6
     t_tol: float = 1e-5
+    failed_criteria: bool = True
 
     def __post_init__(self):
         for name in ("rtol", "iae_floor", "isv_floor", "t_tol"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
                 raise ConfigError(f"accuracy contract {name} = {v!r} must be a finite number >= 0")
+        if not isinstance(self.failed_criteria, bool):
+            raise ConfigError(f"accuracy contract failed_criteria = {self.failed_criteria!r} must be "
+                              "True or False")
 
     def floors(self):
         return np.array([self.iae_floor] * 2 + [self.isv_floor] * 2)
@@ -214,18 +223,22 @@ def _take(tree, idx):
     return jax.tree.map(lambda x: np.asarray(x)[idx], tree)
 
 
-def _criteria(out):
-    return np.concatenate([out["iae"], out["isv"]], axis=1)
-
-
-def _check(fine, coarse, contract: AccuracyContract):
-    """Per member: (accepted, error ratio) of the fine result against the coarse one."""
-    cf, cc = _criteria(fine), _criteria(coarse)
-    scale = contract.rtol * np.abs(cf) + contract.floors()
-    with np.errstate(invalid="ignore", over="ignore"):
-        ratio = np.max(np.abs(cf - cc) / scale, axis=1)
+def step_doubling_check(fine, coarse, contract: AccuracyContract):
+    """Per member: (accepted, error ratio) of the ``fine`` result against the ``coarse``
+    one (dicts of ``iae``, ``isv``, ``failure``, ``t_end`` arrays; module doc, 1.). The
+    criteria are ``(members, k)`` arrays: per axis (k = 2), or, for a caller that reports
+    only their sums over the axes, those sums (k = 1)."""
+    dt = np.abs(np.asarray(fine["t_end"]) - np.asarray(coarse["t_end"]))
+    with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+        ratio = np.maximum(*(
+            np.max(np.abs(np.asarray(fine[k]) - np.asarray(coarse[k]))
+                   / (contract.rtol * np.abs(np.asarray(fine[k])) + floor), axis=1)
+            for k, floor in (("iae", contract.iae_floor), ("isv", contract.isv_floor))))
+        if not contract.failed_criteria:
+            failed = (np.asarray(fine["failure"]) != 0) & (np.asarray(coarse["failure"]) != 0)
+            ratio = np.where(failed, dt / contract.t_tol, ratio)
     same_flags = fine["failure"] == coarse["failure"]
-    t_ok = np.abs(fine["t_end"] - coarse["t_end"]) <= contract.t_tol
+    t_ok = dt <= contract.t_tol
     ok = same_flags & t_ok & np.isfinite(ratio) & (ratio <= 1.0)
     return ok, np.where(np.isfinite(ratio), ratio, np.inf)
 
@@ -272,7 +285,7 @@ def run_members(plants, controller, gains, trajectories, *, engine="fast",
     coarse = run(-1, every)
     fine = run(0, every, progress)
     out = {k: np.array(fine[k]) for k in METRIC_KEYS}
-    ok, err = _check(fine, coarse, eng.contract)
+    ok, err = step_doubling_check(fine, coarse, eng.contract)
     out["engine"] = np.where(ok, 0, -1).astype(np.int32)
     out["error"] = err.copy()
 
@@ -286,7 +299,7 @@ def run_members(plants, controller, gains, trajectories, *, engine="fast",
         if pending.size == 0:
             break
         finer = run(level, pending)
-        ok, err = _check(finer, last, eng.contract)
+        ok, err = step_doubling_check(finer, last, eng.contract)
         for k in METRIC_KEYS:
             out[k][pending[ok]] = finer[k][ok]
         out["engine"][pending[ok]] = level

@@ -12,7 +12,8 @@ gradient tuner counts as the rollouts it differentiates, so ``budget`` rollouts 
 ``budget / n_scenarios`` evaluations here and as many gradient steps there.
 
 Each returns a trace: a list of ``(rollouts, objective, best_so_far)`` and the best raw
-point. Both start from the pole-placement point (the gradient tuner's start): CMA-ES as
+point. Candidates are evaluated in batches (:meth:`Objective.values`): a CMA-ES
+generation at a time, random search in blocks of :data:`RANDOM_BLOCK`. Both start from the pole-placement point (the gradient tuner's start): CMA-ES as
 its mean, random search as its first sample.
 """
 
@@ -28,6 +29,9 @@ from ._optimise import optimise
 
 RANDOM_BOX = 5.0  # raw parameters drawn uniformly in [-5, 5]: sigmoid(5) = 0.993 covers the set
 CMA_SIGMA0 = 2.0  # initial CMA-ES step in raw units: a fifth of the random-search box
+# Random candidates per batch: a generation of CMA-ES is one batch (its population), and
+# random search, which needs no feedback, evaluates blocks of this many at once.
+RANDOM_BLOCK = 50
 
 
 def have_cma() -> bool:
@@ -61,16 +65,16 @@ def cma_es(problem, budget: int, *, sigma0: float = CMA_SIGMA0, seed: int = 0, p
     while used < evals:
         xs = es.ask()
         xs = xs[: evals - used]
-        vals = []
-        for x in xs:
-            v, _, _ = obj.value(np.reshape(x, np.shape(problem.raw0)), eps)
+        # a generation is one batch of len(xs) n rollouts
+        vals, _, _ = obj.values(np.reshape(xs, (len(xs),) + np.shape(problem.raw0)), eps)
+        vals = [float(v) for v in vals]
+        for x, v in zip(xs, vals):
             used += 1
             if v < best:
                 best, best_x = v, np.array(x)
-            vals.append(v)
             _trace_append(trace, used * n, v, best)
-            if progress is not None:
-                progress.update(n)
+        if progress is not None:
+            progress.update(n * len(xs))
         if len(xs) == es.popsize:
             es.tell(xs, vals)
         else:
@@ -88,14 +92,16 @@ def random_search(problem, budget: int, *, seed: int = 0, box: float = RANDOM_BO
     shape = np.shape(problem.raw0)
     trace, best, best_x = [], np.inf, np.asarray(problem.raw0)
     t0 = time.perf_counter()
-    for i in range(evals):
-        x = np.asarray(problem.raw0) if i == 0 else rng.uniform(-box, box, size=shape)
-        v, _, _ = obj.value(x, eps)
-        if v < best:
-            best, best_x = v, x
-        _trace_append(trace, (i + 1) * n, v, best)
+    xs = np.stack([np.asarray(problem.raw0, dtype=float)]
+                  + [rng.uniform(-box, box, size=shape) for _ in range(evals - 1)])
+    for a in range(0, evals, RANDOM_BLOCK):
+        vals, _, _ = obj.values(xs[a:a + RANDOM_BLOCK], eps)
+        for i, v in enumerate(vals, start=a):
+            if v < best:
+                best, best_x = float(v), xs[i]
+            _trace_append(trace, (i + 1) * n, v, best)
         if progress is not None:
-            progress.update(n)
+            progress.update(n * len(vals))
     return dict(method="random", trace=trace, best=best, raw=best_x, seconds=time.perf_counter() - t0,
                 seed=seed, box=box)
 

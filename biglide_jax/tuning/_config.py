@@ -26,9 +26,10 @@ from ..controllers import (
 from ..model._params import paper_params
 from ..studies._simulate import FRICTIONS, MEASUREMENTS, PLANTS
 from ..trajectories._trajectories import paper_trajectory
+from ..sim._engine import ENGINES
 from ._objective import (
     AGGREGATIONS, DEFAULT_CVAR_ALPHA, DEFAULT_FAIL_PENALTY, DEFAULT_IAE_WEIGHT,
-    DEFAULT_SURVIVAL_WEIGHT, DEFAULT_TEMPERATURE, NORMALISATIONS, Objective, Scenario,
+    DEFAULT_SURVIVAL_WEIGHT, DEFAULT_TEMPERATURE, NORMALISATIONS, TUNE_ENGINE, Objective, Scenario,
     parse_scenarios,
 )
 from ._param import FAMILIES, make_parameterisation
@@ -45,6 +46,7 @@ DEFAULT_B2 = 0.9
 OPTIMIZERS = ("adam", "adamw", "adabelief", "sgd")
 SCHEDULES = ("cosine", "constant", "exponential")
 GRAD_MODES = ("auto", "forward", "reverse")
+GRADIENTS = ("adaptive", "fast")
 EXACT_DT = 1e-4  # s: fixed RK4 step of the exact-sign evaluation (adaptive steps stall on sign(S))
 
 
@@ -82,6 +84,13 @@ class TuneConfig:
     # (tuning/bench_grad.py), while "auto" spends 12-30 s tracing and compiling the mode it
     # then drops (BENCHMARKS.md, log row 58).
     grad_mode: str = "reverse"
+    engine: str = "fast"  # every value: the steps', the evaluations', the baselines'
+    engine_dt: float = TUNE_ENGINE.dt
+    # The steps' gradients: "adaptive" (diffrax, grad_mode) or "fast" (fixed steps, the
+    # continuous adjoint; tuning/_optimise.py). Adaptive by default: at the default
+    # problem the fast gradient (1 ms steps, which the contract needs) costs 110 ms
+    # against 135-180 ms and gains no wall time over a tune (BENCHMARKS.md, log row 67).
+    gradient: str = "adaptive"
     checkpoint_every: int = DEFAULT_CHECKPOINT_EVERY
     capacity_iters: int = 6
     exact_eval: bool = True
@@ -93,7 +102,8 @@ class TuneConfig:
                 (self.measurement, "measurement", MEASUREMENTS), (self.friction, "friction", FRICTIONS),
                 (self.objective, "objective", AGGREGATIONS), (self.normalise, "normalisation", NORMALISATIONS),
                 (self.optimizer, "optimizer", OPTIMIZERS), (self.schedule, "schedule", SCHEDULES),
-                (self.grad_mode, "gradient mode", GRAD_MODES)):
+                (self.grad_mode, "gradient mode", GRAD_MODES), (self.engine, "engine", ENGINES),
+                (self.gradient, "gradient", GRADIENTS)):
             if value not in allowed:
                 raise ConfigError(f"unknown {what} {value!r}; allowed: {', '.join(allowed)}")
         if self.controller not in FAMILIES:
@@ -102,6 +112,12 @@ class TuneConfig:
             raise ConfigError(f"steps = {self.steps!r} must be an integer >= 0")
         if not (isinstance(self.checkpoint_every, int) and self.checkpoint_every >= 1):
             raise ConfigError(f"checkpoint interval {self.checkpoint_every!r} must be an integer >= 1")
+        if self.gradient == "fast" and self.engine != "fast":
+            raise ConfigError("the fast gradient needs the fast engine: drop --engine adaptive or "
+                              "--gradient fast")
+        if not (isinstance(self.engine_dt, (int, float)) and math.isfinite(self.engine_dt)
+                and 0 < self.engine_dt <= 0.01):
+            raise ConfigError(f"engine step {self.engine_dt!r} s must be a number in (0, 0.01]")
         if not (0.0 < self.b2 < 1.0):
             raise ConfigError(f"b2 = {self.b2} must be in (0, 1)")
         if not (math.isfinite(self.lr) and self.lr > 0):
@@ -189,7 +205,8 @@ def build_problem(config: TuneConfig, params=None, *, references=None) -> Proble
                     iae_weight=config.iae_weight, aggregation=config.objective,
                     temperature=config.temperature, cvar_alpha=config.cvar_alpha,
                     fail_penalty=config.fail_penalty, survival_weight=config.survival_weight,
-                    normalise=config.normalise, omega=config.omega, references=references)
+                    normalise=config.normalise, omega=config.omega, references=references,
+                    engine=dataclasses.replace(TUNE_ENGINE, kind=config.engine, dt=config.engine_dt))
     # Start at pole placement (for a pose-dependent family at the parameterisation's reference
     # pose, made feasible at every start pose); eps as set.
     g0 = param.initial_gains(config.omega)

@@ -60,16 +60,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..sim._batch import criteria_rows, run_batch, stack
-from ..sim._closedloop import SolverConfig, rollout
-from ..sim._jit import filter_jit, jit
+from ..sim._batch import LANES, criteria_rows, run_batch, stack
+from ..sim._closedloop import SolverConfig
+from ..sim._engine import Engine, as_engine, run_members, step_doubling_check
+from ..sim._jit import jit
 from ..sim._traced import Constant
 from ..controllers import DEFAULT_OMEGA, make_controller
 from .._errors import ConfigError
-from .._failure import FLAG_HIGH, FLAG_LOW, FLAG_STROKE
-from .._rows import rows
 from ..studies._simulate import make_plant
 from ..trajectories._trajectories import PAPER_TRAJECTORIES, paper_trajectory
+from ._cost import _FAST_GRADIENTS, _GAINS, _GRADIENTS, _JACOBIANS, CostSpec, costs_of
 
 DEFAULT_IAE_WEIGHT = 0.5
 DEFAULT_FAIL_PENALTY = 100.0
@@ -78,7 +78,14 @@ DEFAULT_TEMPERATURE = 0.1
 DEFAULT_CVAR_ALPHA = 0.25
 AGGREGATIONS = ("mean", "worst", "cvar")
 NORMALISATIONS = ("total", "scenario")
-_MDOT_MIN = 0.01  # m/s: floor of the margin's approach speed in the failure-time surrogate
+# The tuner's engine: fixed 1 ms steps checked against 2 ms. At 2 ms the cost of the
+# unloaded T1 run of a tuned smc-bs (the scenario with the largest gradient) is off by
+# 2e-3 and fails the contract; at 1 ms by 1e-4 (tuning/README.md). 64 lanes hold eight
+# raw vectors of the default eight scenarios. A run the 1 ms step cannot verify goes to
+# the adaptive path at once: in the tuner's small batches (a CMA-ES generation is 72
+# runs) a refinement pass costs more than the adaptive runs it saves (CMA-ES at 1,600
+# rollouts: 5.6 s against 10.1 s with two refinements).
+TUNE_ENGINE = Engine(dt=1e-3, lanes=64, refinements=0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -152,19 +159,6 @@ def aggregate(J, kind: str, *, temperature=DEFAULT_TEMPERATURE, alpha=DEFAULT_CV
     raise ConfigError(f"unknown objective {kind!r}; allowed: {', '.join(AGGREGATIONS)}")
 
 
-def failure_time(plant, r):
-    """``t*``: the failure time with the implicit-function gradient (see module doc)."""
-    x = r.final_state
-    n = plant.n_pos
-    v = jnp.concatenate([x[n:], jnp.zeros(n)])  # d(positions)/dt = velocities
-    m, mdot = jax.jvp(lambda z: plant.margin(plant.prepare(), rows(z)), (x,), (v,))
-    mdot = jax.lax.stop_gradient(jnp.minimum(mdot, -_MDOT_MIN))
-    m = jnp.where(jnp.isfinite(m), m, 0.0)
-    geometric = (r.failure & (FLAG_LOW | FLAG_HIGH | FLAG_STROKE)) != 0
-    shift = jnp.where(geometric, -m / mdot, 0.0)
-    return jax.lax.stop_gradient(r.t_end) + shift
-
-
 class Objective:
     """The objective of one controller on one plant over a scenario set.
 
@@ -178,7 +172,7 @@ class Objective:
                  aggregation="mean", temperature=DEFAULT_TEMPERATURE, cvar_alpha=DEFAULT_CVAR_ALPHA,
                  fail_penalty=DEFAULT_FAIL_PENALTY, survival_weight=DEFAULT_SURVIVAL_WEIGHT,
                  normalise="total", omega=DEFAULT_OMEGA,
-                 solver: SolverConfig = SolverConfig(), references=None):
+                 solver: SolverConfig = SolverConfig(), engine=TUNE_ENGINE, references=None):
         if aggregation not in AGGREGATIONS:
             raise ConfigError(f"unknown objective {aggregation!r}; allowed: {', '.join(AGGREGATIONS)}")
         if normalise not in NORMALISATIONS:
@@ -209,11 +203,13 @@ class Objective:
                        for s in self.scenarios]
         self.trajs = [paper_trajectory(s.trajectory) for s in self.scenarios]
         self.horizon = float(self.trajs[0].horizon)
+        self.engine = tuner_engine(engine, self.horizon, self.survival_weight)
         self.baseline_gains = [self.ctrl.default_gains(self.omega, tr.start) for tr in self.trajs]
         self._plants_st = stack(self.plants)
         self._trajs_st = stack(self.trajs)
         self.rollouts = 0  # every rollout this objective simulated (gradients included)
         self.nonfinite_grad_entries = 0  # gradient entries zeroed for being NaN / inf
+        self.fallbacks = 0  # scenario gradients the fast engine could not verify (run adaptive)
         self.references = references if references is not None else self._references()
         self._set_scales()
         self._build()
@@ -261,10 +257,11 @@ class Objective:
 
     # ------------------------------------------------------------------ compiled parts
     def _build(self):
-        self._spec = _CostSpec(self.iae_weight, self.fail_penalty, self.horizon, self.survival_weight)
+        self._spec = CostSpec(self.iae_weight, self.fail_penalty, self.horizon, self.survival_weight)
         self._param_arg = Constant(self.param)  # hashed and keyed by its content (sim/_traced.py)
         self._fwd_solver = dataclasses.replace(self.solver, differentiation="forward")
         self._rev_solver = dataclasses.replace(self.solver, differentiation="reverse")
+        self._scales = np.asarray(self._s_iae), np.asarray(self._s_isv)
 
         def agg(J):
             return aggregate(J, self.aggregation, temperature=self.temperature, alpha=self.cvar_alpha)
@@ -272,41 +269,69 @@ class Objective:
         self._agg = jit(agg)
         self._agg_grad = jit(jax.value_and_grad(agg))
 
-    def _value(self, raw, eps, *args):
-        return _VALUES(self._spec, self.ctrl, self._param_arg, raw, eps, *args, self._fwd_solver)
-
-    def _value_gains(self, gains, *args):
-        return _VALUES_OF_GAINS(self._spec, self.ctrl, gains, *args, self._fwd_solver)
-
-    def _jac_fwd(self, raw, eps, *args):
-        return _JACOBIANS(self._spec, self.ctrl, self._param_arg, raw, eps, *args, self._fwd_solver)
-
-    def _grad_rev(self, raw, eps, *args):
-        return _GRADIENTS(self._spec, self.ctrl, self._param_arg, raw, eps, *args, self._rev_solver)
-
     @staticmethod
     def _eps(eps):
         return None if eps is None else jnp.asarray(eps, dtype=float)
 
-    def _args(self):
-        return self._plants_st, self._trajs_st, self._s_iae, self._s_isv
+    def _args(self, lanes=None):
+        """The stacked scenarios (plants, trajectories, scales), or those at ``lanes``."""
+        args = self._plants_st, self._trajs_st, self._s_iae, self._s_isv
+        if lanes is None:
+            return args
+        return jax.tree.map(lambda x: x[lanes], args)
 
     @property
     def n(self) -> int:
         return len(self.scenarios)
 
+    def _run(self, gains, scenario):
+        """Metrics of members ``i`` (``gains`` row ``i`` on scenario ``scenario[i]``) on the
+        engine, each member checked against its contract (:func:`run_members`)."""
+        take = lambda tree: jax.tree.map(lambda x: np.asarray(x)[scenario], tree)
+        out = run_members(take(self._plants_st), self.ctrl, gains, take(self._trajs_st),
+                          engine=self.engine, solver=self.solver, lanes=LANES)
+        self.rollouts += len(scenario)
+        return out
+
+    def _report(self, metrics, scenario):
+        """The reported costs ``J_s`` and details of runs on ``scenario`` (indices)."""
+        s_iae, s_isv = (x[scenario] for x in self._scales)
+        J = costs_of(self._spec, metrics, s_iae, s_isv)
+        aux = dict(iae=np.sum(metrics["iae"], -1), isv=np.sum(metrics["isv"], -1),
+                   failure=np.asarray(metrics["failure"]), t_end=np.asarray(metrics["t_end"]),
+                   engine=np.asarray(metrics["engine"]))
+        return J, aux
+
     # ------------------------------------------------------------------ public API
+    def per_candidate(self, raws, eps=None):
+        """Per-scenario costs of raw vectors ``raws`` (shape ``(K, *raw)``), all in one
+        batch of ``K n`` rollouts on the engine: ``J`` of shape ``(K, n)`` and the details
+        (each ``(K, n)``; ``engine`` 0 or more for a verified fixed step, -1 adaptive)."""
+        raws = np.asarray(raws, dtype=float)
+        K, n = raws.shape[0], self.n
+        e = self._eps(eps)
+        gains = stack([_GAINS(self._param_arg, jnp.asarray(r), e) for r in raws])
+        per_member = jax.tree.map(lambda x: np.asarray(x)[np.repeat(np.arange(K), n)], gains)
+        scenario = np.tile(np.arange(n), K)
+        J, aux = self._report(self._run(per_member, scenario), scenario)
+        return J.reshape(K, n), {k: v.reshape(K, n) for k, v in aux.items()}
+
+    def values(self, raws, eps=None):
+        """The objective of each of the raw vectors ``raws``: ``(values (K,), J (K, n),
+        details)``, one batch (:meth:`per_candidate`)."""
+        J, aux = self.per_candidate(raws, eps)
+        return np.array([float(self._agg(jnp.asarray(j))) for j in J]), J, aux
+
     def per_scenario(self, raw, eps=None):
-        """Per-scenario costs and criteria (numpy) at raw parameters; ``n`` rollouts."""
-        J, aux = self._value(jnp.asarray(raw, dtype=float), self._eps(eps), *self._args())
-        self.rollouts += self.n
-        return np.asarray(J), jax.tree.map(np.asarray, aux)
+        """Per-scenario costs and details (numpy) at raw parameters; ``n`` rollouts."""
+        J, aux = self.per_candidate(np.asarray(raw)[None], eps)
+        return J[0], {k: v[0] for k, v in aux.items()}
 
     def per_scenario_gains(self, gains_list):
         """Per-scenario costs for explicit per-scenario gains (the baseline); ``n`` rollouts."""
-        J, aux = self._value_gains(stack(gains_list), *self._args())
-        self.rollouts += self.n
-        return np.asarray(J), jax.tree.map(np.asarray, aux)
+        scenario = np.arange(self.n)
+        gains = jax.tree.map(np.asarray, stack(gains_list))
+        return self._report(self._run(gains, scenario), scenario)
 
     def value(self, raw, eps=None):
         J, aux = self.per_scenario(raw, eps)
@@ -316,36 +341,77 @@ class Objective:
         J, aux = self.per_scenario_gains(gains_list)
         return float(self._agg(jnp.asarray(J))), J, aux
 
-    def value_and_grad(self, raw, eps=None, mode="forward"):
+    def _adaptive_gradients(self, raw, eps, mode, redo):
+        """Per-scenario gradients and metrics of the scenarios ``redo`` on the adaptive path.
+
+        Every scenario keeps its own lane of the batch of ``n`` (the others hold copies of
+        the first of ``redo``): the vmapped adaptive solve rounds its last SIMD lanes
+        differently (BENCHMARKS.md, log row 65), so a scenario's numbers are those of the
+        full adaptive batch whichever others are recomputed with it.
+        """
+        lanes = np.where(np.isin(np.arange(self.n), redo), np.arange(self.n), redo[0])
+        program, solver = (_JACOBIANS, self._fwd_solver) if mode == "forward" else (_GRADIENTS, self._rev_solver)
+        (_, metrics), jac = program(self._spec, self.ctrl, self._param_arg, raw, self._eps(eps),
+                                    *self._args(lanes), solver)
+        return np.asarray(jac).reshape(self.n, -1), jax.tree.map(np.asarray, metrics)
+
+    def _fast_gradients(self, raw, eps):
+        """The fast engine's gradients (step ``h``), the metrics of the run at ``h / 2``
+        and which scenarios the contract verified (step doubling against the run at
+        ``h``, :func:`~biglide_jax.sim._engine.step_doubling_check`)."""
+        jac, at_h, finer = _FAST_GRADIENTS(self._spec, self.ctrl, self._param_arg, raw, self._eps(eps),
+                                           *self._args(), self.engine.dt)
+        at_h, finer = jax.tree.map(np.array, (at_h, finer))
+        ok, _ = step_doubling_check(_summed(finer), _summed(at_h), self.engine.contract)
+        return np.array(jac).reshape(self.n, -1), finer, ok
+
+    def value_and_grad(self, raw, eps=None, mode="reverse", fast=None):
         """Objective, its gradient with respect to ``raw`` and the per-scenario details.
 
-        Forward mode: one ``jacfwd`` per scenario, which also yields the costs (the primal
-        of the JVP), so a step simulates ``n`` rollouts. Reverse mode: one ``grad`` per
-        scenario (diffrax's checkpointed adjoint).
+        On the fast engine (``fast`` None: the objective's engine; True or False forces
+        it): one batch of the scenarios on the fixed-step driver, the gradient by the
+        continuous adjoint at the engine's step ``h`` (1 ms), the costs reported from a
+        run at ``h / 2`` checked against the run at ``h`` (the engine's contract); a
+        scenario that fails the check is recomputed, value and gradient, on the adaptive
+        path, in ``mode``. On the adaptive path every scenario: forward mode, one
+        ``jacfwd`` per scenario (which also yields the costs); reverse mode, one ``grad``
+        per scenario (diffrax's checkpointed adjoint).
         """
-        raw = jnp.asarray(raw, dtype=float)
-        if mode == "forward":
-            jac, aux = self._jac_fwd(raw, self._eps(eps), *self._args())
-            J = aux.pop("J")
-        elif mode == "reverse":
-            (J, aux), jac = self._grad_rev(raw, self._eps(eps), *self._args())
-        else:
+        if mode not in ("forward", "reverse"):
             raise ConfigError(f"unknown gradient mode {mode!r}; allowed: forward, reverse")
-        self.rollouts += self.n
-        jac = np.asarray(jac).reshape(self.n, -1)
+        raw = jnp.asarray(raw, dtype=float)
+        n = self.n
+        fast = self.engine.kind == "fast" if fast is None else bool(fast)
+        if fast:
+            jac, metrics, ok = self._fast_gradients(raw, eps)
+            metrics["engine"] = np.where(ok, 0, -1).astype(np.int32)
+            redo = np.flatnonzero(~ok)
+            self.fallbacks += redo.size
+        else:
+            jac, metrics, redo = None, None, np.arange(n)
+        if redo.size:
+            jac_a, met_a = self._adaptive_gradients(raw, eps, mode, redo)
+            if jac is None:
+                jac, metrics = jac_a, dict(met_a, engine=np.full(n, -1, np.int32))
+            else:
+                jac[redo] = jac_a[redo]
+                for k, v in met_a.items():
+                    metrics[k][redo] = v[redo]
+        self.rollouts += n + (redo.size if fast else 0)
+        J, aux = self._report(metrics, np.arange(n))
         bad = ~np.isfinite(jac)
         self.nonfinite_grad_entries += int(bad.sum())
         jac = np.where(bad, 0.0, jac)
         norms = np.linalg.norm(jac, axis=1, keepdims=True)
         jac = jac * np.minimum(1.0, self.fail_penalty / np.maximum(norms, 1e-300))
-        J = np.asarray(J)
         val, wts = self._agg_grad(jnp.asarray(J))
         grad = (np.asarray(wts) @ jac).reshape(np.shape(raw))
-        return float(val), grad, J, jax.tree.map(np.asarray, aux)
+        return float(val), grad, J, aux
 
     # ------------------------------------------------------------------ evaluation
     def evaluate(self, gains, *, sign="tanh", solver: SolverConfig | None = None, plant=None) -> list[dict]:
-        """Criteria rows (``criteria_rows``) of gains (one set, or one per scenario)."""
+        """Criteria rows (``criteria_rows``) of gains (one set, or one per scenario) on the
+        adaptive path (the reference: the baseline's references come from it)."""
         gl = gains if isinstance(gains, (list, tuple)) else [gains] * self.n
         ctrl = self.ctrl if sign == "tanh" else make_controller(self.name, self.params, sign)
         plants = self.plants if plant is None else [
@@ -357,78 +423,20 @@ class Objective:
         return criteria_rows(out)
 
 
-@dataclasses.dataclass(frozen=True)
-class _CostSpec:
-    """The constants of a scenario's cost (module doc): IAE weight ``w``, failure penalty
-    ``P``, horizon ``T`` (s), survival weight ``rho``."""
-
-    iae_weight: float
-    fail_penalty: float
-    horizon: float
-    survival_weight: float
+def _summed(metrics: dict) -> dict:
+    """Metrics with the criteria summed over the axes: what the tuner reports of them."""
+    return dict(metrics, iae=np.sum(metrics["iae"], -1, keepdims=True),
+                isv=np.sum(metrics["isv"], -1, keepdims=True))
 
 
-def _scenario_cost(spec: _CostSpec, ctrl, gains, plant, traj, s_iae, s_isv, solver):
-    """One scenario's cost ``J_s`` and its criteria (module doc)."""
-    w, P, T, rho = spec.iae_weight, spec.fail_penalty, spec.horizon, spec.survival_weight
-    r = rollout(plant, ctrl, gains, traj, solver=solver)
-    iae, isv = jnp.sum(r.iae), jnp.sum(r.isv)
-    ok = r.failure == 0
-    stable_cost = w * iae / s_iae + (1.0 - w) * isv / s_isv
-    stable_cost = jnp.where(jnp.isfinite(stable_cost), stable_cost, 0.0)
-    t_star = jnp.clip(failure_time(plant, r), 0.0, T)
-    fail_cost = P * (1.0 + rho * (1.0 - t_star / T))
-    J = jnp.where(ok, stable_cost, fail_cost)
-    return J, dict(iae=iae, isv=isv, failure=r.failure, t_end=r.t_end)
-
-
-def _raw_cost(spec, ctrl, param):
-    """The cost as a function of the raw parameters (``param`` a :class:`Constant`)."""
-    def f(raw, eps, plant, traj, s_iae, s_isv, solver):
-        return _scenario_cost(spec, ctrl, param.value.gains(raw, eps), plant, traj, s_iae, s_isv, solver)
-    return f
-
-
-_SCENARIOS = (None, None, 0, 0, 0, 0, None)  # raw and eps shared; plant, trajectory, scales each
-
-
-def _over_scenarios(f, raw, eps, plants, trajs, s_iae, s_isv, solver):
-    """``f(raw, eps, plant, traj, s_iae, s_isv, solver)`` for every scenario."""
-    return jax.vmap(f, in_axes=_SCENARIOS)(raw, eps, plants, trajs, s_iae, s_isv, solver)
-
-
-def _scenario_values(spec, ctrl, param, *args):
-    return _over_scenarios(_raw_cost(spec, ctrl, param), *args)
-
-
-def _scenario_values_of_gains(spec, ctrl, gains, plants, trajs, s_iae, s_isv, solver):
-    return jax.vmap(lambda g, plant, traj, a, b: _scenario_cost(spec, ctrl, g, plant, traj, a, b, solver))(
-        gains, plants, trajs, s_iae, s_isv)
-
-
-def _scenario_jacobians(spec, ctrl, param, *args):
-    return _over_scenarios(_jac_with_primal(_raw_cost(spec, ctrl, param)), *args)
-
-
-def _scenario_gradients(spec, ctrl, param, *args):
-    return _over_scenarios(jax.value_and_grad(_raw_cost(spec, ctrl, param), has_aux=True), *args)
-
-
-# Module-level programs (their traces kept between runs, sim/_traced.py). The forward
-# batches compile without XLA's region-based copy insertion, the gradients with it
-# (sim/_jit.py): objective 35 against 39 ms, forward-mode gradient 165-175 against
-# 215-220 ms, reverse level (BENCHMARKS.md, log row 62).
-_VALUES = filter_jit(_scenario_values, compiler_options=None)
-_VALUES_OF_GAINS = filter_jit(_scenario_values_of_gains, compiler_options=None)
-_JACOBIANS = filter_jit(_scenario_jacobians)
-_GRADIENTS = filter_jit(_scenario_gradients)
-
-
-def _jac_with_primal(f):
-    """jacfwd that also returns the primal output (in the aux dict under "J")."""
-    def wrapped(raw, *args):
-        def g(r):
-            J, aux = f(r, *args)
-            return J, dict(aux, J=J)
-        return jax.jacfwd(g, has_aux=True)(raw)
-    return wrapped
+def tuner_engine(engine, horizon: float, survival_weight: float) -> Engine:
+    """``engine`` with the tuner's contract: what the tuner reports of a scenario is its
+    cost ``J_s``. A stable scenario's criteria are held to the engine's contract as they
+    are; a failed one costs ``P (1 + rho (1 - t*/T))``, at least ``P``, which moves by
+    ``P rho dt*/T``: its failure time to ``rtol T / rho`` keeps ``J_s`` within ``rtol``
+    (its criteria up to the failure are not part of it)."""
+    eng = as_engine(engine)
+    c = eng.contract
+    t_tol = horizon if survival_weight <= 0 else min(horizon, c.rtol * horizon / survival_weight)
+    return dataclasses.replace(eng, contract=dataclasses.replace(c, t_tol=max(c.t_tol, t_tol),
+                                                                 failed_criteria=False))

@@ -1,6 +1,20 @@
 """The gradient tuner's loop: optax steps on the objective, checkpoints, resume; and the
 measurement that picks forward or reverse mode.
 
+**Which gradient.** With ``gradient="fast"`` (on the fast engine) a step takes the fast gradient
+(:meth:`Objective.value_and_grad`: fixed steps, continuous adjoint, every scenario's
+value verified, unverified scenarios on the adaptive path) once some scenario was stable
+at the step before; while every scenario fails (the start of an elastic-plant tune from
+pole placement) it takes the adaptive gradient. Then the only signal is the gradient of
+the failure times, of unstable loops, and fixed steps do not resolve it: at the
+pole-placement start the fixed-step gradients at 1 ms are 16-160 % off a converged
+reference (rtol 1e-10) in the unloaded scenarios, the adaptive one (rtol 1e-7) 0.4-25 %,
+and tunes that took the fixed-step gradient there left the all-failing plateau within
+70 steps in 7 (continuous adjoint) and 4 (exact discrete derivative) of 11 learning
+rates, against 11 of 11 with the adaptive gradient (BENCHMARKS.md, log row 67). Once a
+scenario is stable its criteria dominate the gradient, and the fast one is within
+0.2 % of the reference there (1.5 % for the set).
+
 A checkpoint (``DIR/checkpoint.pkl``, every ``checkpoint_every`` steps) holds the raw
 parameters, the optimiser state and the history; a tune started again with the same
 options (the same :meth:`TuneConfig.key`) in the same directory resumes from it and
@@ -32,11 +46,15 @@ def measure_costs(problem: Problem, raw, modes=("forward", "reverse"), repeats: 
     """Wall time of one batch of forward rollouts and of one gradient per mode (compiled).
 
     Returns ``{"forward_rollout_s", "rollout_compile_s", "<mode>_grad_s", "<mode>_ratio",
-    "<mode>_compile_s"}`` (the compile times include the first run);
+    "<mode>_compile_s"}`` (the compile times include the first run), the modes those of
+    the adaptive path and, with the fast gradient, ``fast``;
     every evaluation counts its rollouts in ``problem.objective.rollouts``.
     """
     obj, eps = problem.objective, problem.eps_at(0)
     out = {}
+    grads = [(m, dict(mode=m, fast=False)) for m in modes]
+    if problem.config.gradient == "fast":
+        grads.append(("fast", dict(mode="reverse", fast=True)))
     t0 = time.perf_counter()
     obj.per_scenario(raw, eps)
     out["rollout_compile_s"] = time.perf_counter() - t0
@@ -46,14 +64,14 @@ def measure_costs(problem: Problem, raw, modes=("forward", "reverse"), repeats: 
         obj.per_scenario(raw, eps)
         ts.append(time.perf_counter() - t0)
     out["forward_rollout_s"] = float(np.median(ts))
-    for mode in modes:
+    for mode, how in grads:
         t0 = time.perf_counter()
-        obj.value_and_grad(raw, eps, mode)
+        obj.value_and_grad(raw, eps, **how)
         out[f"{mode}_compile_s"] = time.perf_counter() - t0
         ts = []
         for _ in range(repeats):
             t0 = time.perf_counter()
-            obj.value_and_grad(raw, eps, mode)
+            obj.value_and_grad(raw, eps, **how)
             ts.append(time.perf_counter() - t0)
         out[f"{mode}_grad_s"] = float(np.median(ts))
         out[f"{mode}_ratio"] = out[f"{mode}_grad_s"] / out["forward_rollout_s"]
@@ -160,12 +178,16 @@ def optimise(problem: Problem, *, out_dir=None, resume: bool = True, progress: b
             k = state["step"]
             eps = problem.eps_at(k)
             t0 = time.perf_counter()
-            val, grad, J, aux = obj.value_and_grad(raw, eps, mode)
+            fast = (cfg.gradient == "fast" and bool(state["history"])
+                    and state["history"][-1]["stable"] > 0)
+            before = obj.fallbacks
+            val, grad, J, aux = obj.value_and_grad(raw, eps, mode, fast=fast)
             dt = time.perf_counter() - t0
             gains = problem.param.gains(raw, eps)
             row = dict(step=k, objective=val, **_terms(problem, J, aux), lr=float(lr_fn(k)),
                        grad_norm=float(np.linalg.norm(grad)), nonfinite_zeroed=obj.nonfinite_grad_entries,
-                       rollouts=obj.rollouts,
+                       rollouts=obj.rollouts, gradient="fast" if fast else "adaptive",
+                       recomputed=obj.fallbacks - before,
                        wall_s=round(elapsed0 + time.perf_counter() - t_run, 3), step_s=round(dt, 4),
                        **_gain_columns(gains))
             state["history"].append(row)
