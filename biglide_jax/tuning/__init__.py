@@ -13,7 +13,7 @@ from ..controllers import AbstractParameterisation
 from ..studies._tuned import targets, tuned_gains_from_dir
 from ._baselines import CMA_SIGMA0, RANDOM_BOX, cma_es, gradient, random_search
 from ._config import (
-    DEFAULT_B2, DEFAULT_CHECKPOINT_EVERY, DEFAULT_LR, DEFAULT_STEPS, EXACT_DT, GRAD_MODES, OPTIMIZERS,
+    DEFAULT_B2, DEFAULT_CHECKPOINT_EVERY, DEFAULT_LR, DEFAULT_STEPS, EXACT_DT, GRAD_MODES, GRADIENTS, OPTIMIZERS,
     SCHEDULES, Problem, TuneConfig, build_problem, make_optimizer,
 )
 from ._evaluate import compare_blackbox, evaluate_result, write_gain_table
@@ -25,7 +25,7 @@ from ._tune import run_tune
 
 __all__ = [
     "AGGREGATIONS", "AbstractParameterisation", "CHECKPOINT", "CMA_SIGMA0", "DEFAULT_B2",
-    "DEFAULT_CHECKPOINT_EVERY", "DEFAULT_LR", "DEFAULT_STEPS", "EXACT_DT", "FAMILIES", "GRAD_MODES",
+    "DEFAULT_CHECKPOINT_EVERY", "DEFAULT_LR", "DEFAULT_STEPS", "EXACT_DT", "FAMILIES", "GRAD_MODES", "GRADIENTS",
     "NORMALISATIONS", "OPTIMIZERS", "Objective", "Problem", "RANDOM_BOX", "SCHEDULES", "Scenario",
     "TuneConfig", "aggregate", "build_problem", "cma_es", "compare_blackbox", "evaluate_result",
     "final_raw", "gradient", "make_optimizer", "make_parameterisation", "measure_costs", "optimise",

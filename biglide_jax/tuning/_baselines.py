@@ -11,8 +11,8 @@ one objective evaluation simulates one rollout per scenario, and a gradient step
 gradient tuner counts as the rollouts it differentiates, so ``budget`` rollouts buy
 ``budget / n_scenarios`` evaluations here and as many gradient steps there.
 
-Each returns a trace: a list of ``(rollouts, objective, best_so_far)`` and the best raw
-point. Candidates are evaluated in batches (:meth:`Objective.values`): a CMA-ES
+Each returns a trace: a list of ``(rollouts, objective, best_so_far, seconds)`` (seconds
+since the method started, for comparisons at equal wall time) and the best raw point. Candidates are evaluated in batches (:meth:`Objective.values`): a CMA-ES
 generation at a time, random search in blocks of :data:`RANDOM_BLOCK`. Both start from the pole-placement point (the gradient tuner's start): CMA-ES as
 its mean, random search as its first sample.
 """
@@ -41,13 +41,15 @@ def have_cma() -> bool:
     return importlib.util.find_spec("cma") is not None
 
 
-def _trace_append(trace, rollouts, value, best):
-    trace.append(dict(rollouts=int(rollouts), objective=float(value), best=float(best)))
+def _trace_append(trace, rollouts, value, best, seconds):
+    trace.append(dict(rollouts=int(rollouts), objective=float(value), best=float(best),
+                      seconds=float(seconds)))
 
 
 def cma_es(problem, budget: int, *, sigma0: float = CMA_SIGMA0, seed: int = 0, popsize: int | None = None,
-           progress=None) -> dict:
-    """CMA-ES on the raw parameters, ``budget`` rollouts (``budget // n`` evaluations)."""
+           progress=None, seconds: float | None = None) -> dict:
+    """CMA-ES on the raw parameters, ``budget`` rollouts (``budget // n`` evaluations), or
+    fewer if ``seconds`` of wall time run out first (checked after each generation)."""
     if not have_cma():
         raise ImportError("CMA-ES needs the cma package (pip install cma)")
     import cma
@@ -62,7 +64,7 @@ def cma_es(problem, budget: int, *, sigma0: float = CMA_SIGMA0, seed: int = 0, p
     es = cma.CMAEvolutionStrategy(x0, sigma0, opts)
     trace, best, best_x, used = [], np.inf, x0, 0
     t0 = time.perf_counter()
-    while used < evals:
+    while used < evals and (seconds is None or time.perf_counter() - t0 < seconds):
         xs = es.ask()
         xs = xs[: evals - used]
         # a generation is one batch of len(xs) n rollouts
@@ -72,7 +74,7 @@ def cma_es(problem, budget: int, *, sigma0: float = CMA_SIGMA0, seed: int = 0, p
             used += 1
             if v < best:
                 best, best_x = v, np.array(x)
-            _trace_append(trace, used * n, v, best)
+            _trace_append(trace, used * n, v, best, time.perf_counter() - t0)
         if progress is not None:
             progress.update(n * len(xs))
         if len(xs) == es.popsize:
@@ -83,8 +85,10 @@ def cma_es(problem, budget: int, *, sigma0: float = CMA_SIGMA0, seed: int = 0, p
                 seconds=time.perf_counter() - t0, seed=seed, popsize=es.popsize, sigma0=sigma0)
 
 
-def random_search(problem, budget: int, *, seed: int = 0, box: float = RANDOM_BOX, progress=None) -> dict:
-    """Uniform samples of the raw box (the first one the pole-placement start)."""
+def random_search(problem, budget: int, *, seed: int = 0, box: float = RANDOM_BOX, progress=None,
+                  seconds: float | None = None) -> dict:
+    """Uniform samples of the raw box (the first one the pole-placement start): ``budget``
+    rollouts, or fewer if ``seconds`` of wall time run out first (checked per block)."""
     obj, eps = problem.objective, problem.final_eps
     n = obj.n
     evals = max(budget // n, 1)
@@ -95,11 +99,13 @@ def random_search(problem, budget: int, *, seed: int = 0, box: float = RANDOM_BO
     xs = np.stack([np.asarray(problem.raw0, dtype=float)]
                   + [rng.uniform(-box, box, size=shape) for _ in range(evals - 1)])
     for a in range(0, evals, RANDOM_BLOCK):
+        if seconds is not None and time.perf_counter() - t0 >= seconds:
+            break
         vals, _, _ = obj.values(xs[a:a + RANDOM_BLOCK], eps)
         for i, v in enumerate(vals, start=a):
             if v < best:
                 best, best_x = float(v), xs[i]
-            _trace_append(trace, (i + 1) * n, v, best)
+            _trace_append(trace, (i + 1) * n, v, best, time.perf_counter() - t0)
         if progress is not None:
             progress.update(n * len(vals))
     return dict(method="random", trace=trace, best=best, raw=best_x, seconds=time.perf_counter() - t0,
@@ -117,7 +123,7 @@ def gradient(problem, budget: int, progress: bool = False) -> dict:
     trace, best = [], np.inf
     for k, row in enumerate(state["history"]):
         best = min(best, row["objective"])
-        _trace_append(trace, (k + 1) * n, row["objective"], best)
+        _trace_append(trace, (k + 1) * n, row["objective"], best, row["wall_s"])
     raw = state["best"]["raw"]  # the best evaluated iterate, inside the budget
     return dict(method="gradient", trace=trace, best=best, raw=raw, seconds=time.perf_counter() - t0,
                 steps=steps, grad_mode=state["grad_mode"])
