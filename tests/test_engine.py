@@ -127,6 +127,24 @@ def test_a_member_does_not_depend_on_its_batch(smc_bs_elastic):
             np.testing.assert_array_equal(other[k][j], out[k][i], err_msg=f"member {i}, {k}")
 
 
+def test_a_member_does_not_depend_on_the_size_of_its_calls(smc_bs_elastic, monkeypatch):
+    # A pass of few members runs in calls of 8 lanes (sim/_engine.py, _CALL_SIZES): the
+    # numbers must be those of calls of the engine's full 64 lanes, bit for bit, the
+    # refinements and the adaptive fallback included.
+    import biglide_jax.sim._engine as engine_module
+    members, out, _ = smc_bs_elastic
+    ctrl = bj.make_controller("smc-bs", PARAMS)
+    args = (bj.stack([m[0] for m in members]), ctrl, bj.stack([m[1] for m in members]),
+            bj.stack([m[2] for m in members]))
+    small = run_members(*args, engine=Engine(lanes=64))
+    monkeypatch.setattr(engine_module, "_CALL_SIZES", ())
+    full = run_members(*args, engine=Engine(lanes=64))
+    assert engine_module._call_lanes(len(members), 64) == 64
+    assert set(small["engine"].tolist()) != {0}  # refinements or fallbacks were exercised
+    for k in ("iae", "isv", "failure", "t_end", "engine", "error"):
+        np.testing.assert_array_equal(small[k], full[k], err_msg=k)
+
+
 def test_an_adaptive_member_does_not_depend_on_its_place_in_a_call():
     # XLA's CPU code for the vmapped adaptive solve rounds the batch's last SIMD vector
     # differently (sim/_batch.py, TAIL_LANES): the same member first and last of 16, in

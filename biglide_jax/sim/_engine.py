@@ -45,8 +45,10 @@ for :math:`h/2^k`, -1 for adaptive) and its step-doubling estimate (``error``: t
 largest :math:`|C_h - C_{2h}| / (r|C_h| + a_C)`, at most 1 when accepted; NaN when
 adaptive).
 
-**Determinism.** The fixed-step driver is elementwise along the batch and always runs
-calls of ``lanes`` members per device (the last padded), the adaptive path likewise
+**Determinism.** The fixed-step driver is elementwise along the batch and runs calls of
+``lanes`` members per device (the last padded; a pass of few members in calls of 8 or
+64, which give the same numbers bit for bit), the adaptive path in calls of its own
+``lanes``
 (:func:`~biglide_jax.sim.run_stacked`); which members fall back depends on each member's
 own numbers only. So a member's result is the same bit for bit whatever batch it is in,
 the chunking and the number of devices (``tests/test_engine.py``).
@@ -166,6 +168,23 @@ _start_jit = filter_jit(_start_members)
 _pass_jit = filter_jit(integrate_uniform)
 
 
+# Lanes of a call below the engine's ``lanes``, for passes of few members (a refinement,
+# the tuner's eight scenarios, a capacity round): a member's numbers do not depend on
+# the call's size (the driver is elementwise along the batch; bit for bit from 8 to 256
+# lanes, tests/test_engine.py), its cost does.
+_CALL_SIZES = (8, 64)
+
+
+def _call_lanes(count, lanes):
+    """Lanes per call for a pass of ``count`` members: the smallest of
+    :data:`_CALL_SIZES` that holds one device's share, else ``lanes``."""
+    per_device = -(-count // len(jax.local_devices()))
+    for size in _CALL_SIZES:
+        if size < lanes and per_device <= size:
+            return size
+    return lanes
+
+
 def _chunks(n, lanes):
     """Calls of ``lanes`` members: ``(first, end, device)``, the devices taken in turn."""
     devices = jax.local_devices()
@@ -184,6 +203,7 @@ def _per_device(program, arrays, members, controller, lanes):
     padded with copies of its first; the calls are dispatched before any result is read,
     so the devices work together. Returns ``[(members in the call, outputs)]``."""
     local_ctrl, outs = {}, []
+    lanes = _call_lanes(len(members), lanes)
     for a, b, dev in _chunks(len(members), lanes):
         idx = _padded(members, a, b, lanes)
         ctrl = local_ctrl.setdefault(dev, jax.device_put(controller, dev))
