@@ -262,6 +262,7 @@ class Objective:
         self._fwd_solver = dataclasses.replace(self.solver, differentiation="forward")
         self._rev_solver = dataclasses.replace(self.solver, differentiation="reverse")
         self._scales = np.asarray(self._s_iae), np.asarray(self._s_isv)
+        self._gathered = {}  # lanes -> the scenarios' stacked arrays at those lanes
 
         def agg(J):
             return aggregate(J, self.aggregation, temperature=self.temperature, alpha=self.cvar_alpha)
@@ -274,11 +275,16 @@ class Objective:
         return None if eps is None else jnp.asarray(eps, dtype=float)
 
     def _args(self, lanes=None):
-        """The stacked scenarios (plants, trajectories, scales), or those at ``lanes``."""
+        """The stacked scenarios (plants, trajectories, scales), or those at ``lanes``
+        (gathered once per set of lanes: a gather per leaf costs more than a tuner's
+        step can spare)."""
         args = self._plants_st, self._trajs_st, self._s_iae, self._s_isv
-        if lanes is None:
+        if lanes is None or np.array_equal(lanes, np.arange(self.n)):
             return args
-        return jax.tree.map(lambda x: x[lanes], args)
+        key = tuple(np.asarray(lanes).tolist())
+        if key not in self._gathered:
+            self._gathered[key] = jax.tree.map(lambda x: x[np.asarray(lanes)], args)
+        return self._gathered[key]
 
     @property
     def n(self) -> int:
