@@ -296,6 +296,18 @@ def test_batched_values_equal_single_ones(problem):
     np.testing.assert_allclose(J[1], Ja, rtol=1e-3)
 
 
+def test_a_time_limited_random_search_draws_the_same_candidates(problem):
+    # compare.py --equal-time gives the black-box methods a wall time and a budget they
+    # never reach: the search stops after a block, its candidates those of a budgeted one
+    from biglide_jax.tuning._baselines import RANDOM_BLOCK
+    n = problem.objective.n
+    timed = tu.random_search(problem, 10 ** 9, seconds=1e-9)
+    budgeted = tu.random_search(problem, RANDOM_BLOCK * n)
+    assert len(timed["trace"]) == RANDOM_BLOCK
+    assert [t["objective"] for t in timed["trace"]] == [t["objective"] for t in budgeted["trace"]]
+    assert all(t["seconds"] >= 0 for t in timed["trace"])
+
+
 def test_the_tuners_contract_holds_a_failed_scenario_to_its_cost():
     from biglide_jax.tuning._objective import tuner_engine
     eng = tuner_engine("fast", 2.0, 0.01)

@@ -49,7 +49,8 @@ def _trace_append(trace, rollouts, value, best, seconds):
 def cma_es(problem, budget: int, *, sigma0: float = CMA_SIGMA0, seed: int = 0, popsize: int | None = None,
            progress=None, seconds: float | None = None) -> dict:
     """CMA-ES on the raw parameters, ``budget`` rollouts (``budget // n`` evaluations), or
-    fewer if ``seconds`` of wall time run out first (checked after each generation)."""
+    fewer if ``seconds`` of wall time run out first (checked after each generation; the
+    first always runs)."""
     if not have_cma():
         raise ImportError("CMA-ES needs the cma package (pip install cma)")
     import cma
@@ -64,7 +65,7 @@ def cma_es(problem, budget: int, *, sigma0: float = CMA_SIGMA0, seed: int = 0, p
     es = cma.CMAEvolutionStrategy(x0, sigma0, opts)
     trace, best, best_x, used = [], np.inf, x0, 0
     t0 = time.perf_counter()
-    while used < evals and (seconds is None or time.perf_counter() - t0 < seconds):
+    while used < evals and (seconds is None or used == 0 or time.perf_counter() - t0 < seconds):
         xs = es.ask()
         xs = xs[: evals - used]
         # a generation is one batch of len(xs) n rollouts
@@ -88,7 +89,8 @@ def cma_es(problem, budget: int, *, sigma0: float = CMA_SIGMA0, seed: int = 0, p
 def random_search(problem, budget: int, *, seed: int = 0, box: float = RANDOM_BOX, progress=None,
                   seconds: float | None = None) -> dict:
     """Uniform samples of the raw box (the first one the pole-placement start): ``budget``
-    rollouts, or fewer if ``seconds`` of wall time run out first (checked per block)."""
+    rollouts, or fewer if ``seconds`` of wall time run out first (checked per block; the
+    first always runs)."""
     obj, eps = problem.objective, problem.final_eps
     n = obj.n
     evals = max(budget // n, 1)
@@ -96,15 +98,17 @@ def random_search(problem, budget: int, *, seed: int = 0, box: float = RANDOM_BO
     shape = np.shape(problem.raw0)
     trace, best, best_x = [], np.inf, np.asarray(problem.raw0)
     t0 = time.perf_counter()
-    xs = np.stack([np.asarray(problem.raw0, dtype=float)]
-                  + [rng.uniform(-box, box, size=shape) for _ in range(evals - 1)])
     for a in range(0, evals, RANDOM_BLOCK):
-        if seconds is not None and time.perf_counter() - t0 >= seconds:
+        if seconds is not None and a > 0 and time.perf_counter() - t0 >= seconds:
             break
-        vals, _, _ = obj.values(xs[a:a + RANDOM_BLOCK], eps)
+        # drawn block by block (the same sequence as one by one): a time-limited search
+        # may be given a budget it never reaches
+        xs = np.stack([np.asarray(problem.raw0, dtype=float) if i == 0 else rng.uniform(-box, box, size=shape)
+                       for i in range(a, min(a + RANDOM_BLOCK, evals))])
+        vals, _, _ = obj.values(xs, eps)
         for i, v in enumerate(vals, start=a):
             if v < best:
-                best, best_x = float(v), xs[i]
+                best, best_x = float(v), xs[i - a]
             _trace_append(trace, (i + 1) * n, v, best, time.perf_counter() - t0)
         if progress is not None:
             progress.update(n * len(vals))
