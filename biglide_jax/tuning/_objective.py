@@ -371,11 +371,11 @@ class Objective:
         ok, _ = step_doubling_check(_summed(finer), _summed(at_h), self.engine.contract)
         return np.array(jac).reshape(self.n, -1), finer, ok
 
-    def value_and_grad(self, raw, eps=None, mode="reverse", fast=None):
+    def value_and_grad(self, raw, eps=None, mode="reverse", fast=False):
         """Objective, its gradient with respect to ``raw`` and the per-scenario details.
 
-        On the fast engine (``fast`` None: the objective's engine; True or False forces
-        it): one batch of the scenarios on the fixed-step driver, the gradient by the
+        The adaptive gradient unless ``fast`` (as ``biglide tune``, whose default
+        ``gradient`` is "adaptive"). With ``fast``, on the fast engine: one batch of the scenarios on the fixed-step driver, the gradient by the
         continuous adjoint at the engine's step ``h`` (1 ms), the costs reported from a
         run at ``h / 2`` checked against the run at ``h`` (the engine's contract); a
         scenario that fails the check is recomputed, value and gradient, on the adaptive
@@ -387,7 +387,9 @@ class Objective:
             raise ConfigError(f"unknown gradient mode {mode!r}; allowed: forward, reverse")
         raw = jnp.asarray(raw, dtype=float)
         n = self.n
-        fast = self.engine.kind == "fast" if fast is None else bool(fast)
+        if fast and self.engine.kind != "fast":
+            raise ConfigError("the fast gradient needs the fast engine (this objective's is "
+                              f"{self.engine.kind!r})")
         if fast:
             jac, metrics, ok = self._fast_gradients(raw, eps)
             metrics["engine"] = np.where(ok, 0, -1).astype(np.int32)
