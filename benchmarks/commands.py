@@ -117,28 +117,31 @@ def run_commands(*, b_t: float, samples: int = 100_000, eval_rows=(1024, 8192), 
         params = tmp / "params.json"
         _params_file(params, b_t)
 
-        def run_eval(n):
+        def run_eval(n, dtype="float64"):
             table = tmp / f"gains{n}.csv"
             _gain_table(table, n)
+            out = tmp / f"eval{n}-{dtype}.csv"
             r = timed(biglide("eval", "--controller", "smc-bs", "--gains", str(table),
                               "--trajectories", "T1", "--dm", "0", "--params", str(params),
-                              "--no-progress", "--out", str(tmp / f"eval{n}.csv")), cache=cache)
-            return dict(r, rows=n, printed_marginal_per_s=_printed_rate(r["stdout"]))
+                              "--no-progress", "--out", str(out), "--dtype", dtype), cache=cache)
+            frame = pd.read_csv(out)
+            return dict(r, rows=n, printed_marginal_per_s=_printed_rate(r["stdout"]),
+                        stable=int(frame["stable"].sum()),
+                        engines={str(k): int(v) for k, v in frame["engine"].value_counts().items()})
 
         lo, hi = min(eval_rows), max(eval_rows)
-        # A first run fills the cache, so that both runs of the difference load the same
-        # programs (a cold one would put its compilation into the difference).
-        log(f"[bench] biglide eval, {lo} rows x T1, cold ...")
-        eval_cold = run_eval(lo)
-        ev = {}
-        for n in eval_rows:
-            log(f"[bench] biglide eval, {n} rows x T1 ...")
-            ev[n] = run_eval(n)
-        extra = ev[hi]["wall_s"] - ev[lo]["wall_s"]
-        for n in eval_rows:
-            ev[n]["stable"] = int(pd.read_csv(tmp / f"eval{n}.csv")["stable"].sum())
-        res["eval"] = dict(runs={str(k): v for k, v in ev.items()}, cold=eval_cold,
-                           marginal_per_s=(hi - lo) / extra if extra > 0 else None)
+        for dtype, key in (("float64", "eval"), ("float32", "eval_float32")):
+            # A first run fills the cache, so that both runs of the difference load the
+            # same programs (a cold one would put its compilation into the difference).
+            log(f"[bench] biglide eval --dtype {dtype}, {lo} rows x T1, cold ...")
+            cold = run_eval(lo, dtype)
+            ev = {}
+            for n in eval_rows:
+                log(f"[bench] biglide eval --dtype {dtype}, {n} rows x T1 ...")
+                ev[n] = run_eval(n, dtype)
+            extra = ev[hi]["wall_s"] - ev[lo]["wall_s"]
+            res[key] = dict(runs={str(k): v for k, v in ev.items()}, cold=cold,
+                            marginal_per_s=(hi - lo) / extra if extra > 0 else None)
         log(f"[bench] biglide sweep --samples {samples} ...")
         res["sweep"] = timed(biglide("sweep", "--controller", "smc-bs", "--samples", str(samples),
                                      "--params", str(params), "--no-progress", "--out", str(tmp / "sweep")),

@@ -301,6 +301,17 @@ def commands_report(cm: dict, c: dict, sp: dict) -> str:
         L.append(f"| `biglide eval` marginal rate as the command prints it ({evals[-1][0]} rows: the blocks "
                  f"after the first) | {pm:.0f}/s = {pm / c['per_s']:.1f}x the C loop | >= 5x C | "
                  f"{_met(pm >= 5 * c['per_s'])} |")
+    single = cm.get("eval_float32")
+    if single:
+        runs32 = sorted(single["runs"].items(), key=lambda kv: int(kv[0]))
+        n32, r32 = runs32[-1]
+        pm, m32 = r32.get("printed_marginal_per_s"), single["marginal_per_s"]
+        engines = ", ".join(f"{v} {k}" for k, v in r32.get("engines", {}).items())
+        diff = f"; whole processes {m32:.0f}/s = {m32 / c['per_s']:.1f}x" if m32 else ""
+        if pm:
+            L.append(f"| `biglide eval --dtype float32`, {n32} rows, the marginal rate it prints "
+                     f"({engines}) | {pm:.0f}/s = {pm / c['per_s']:.1f}x the C loop{diff} | >= 5x C | "
+                     f"{_met(pm >= 5 * c['per_s'])} |")
     for key, label, limit in (("reproduce", "`biglide reproduce`", 90),
                               ("tune", "`biglide tune --controller smc-bs`", 40)):
         if key in cm:

@@ -18,7 +18,9 @@ import numpy as np
 import pytest
 
 import biglide_jax as bj
-from biglide_jax.sim._engine import AccuracyContract, Engine, run_members, step_doubling_check
+from biglide_jax.sim._engine import (
+    AccuracyContract, Engine, engine_labels, run_members, step_doubling_check,
+)
 
 PARAMS = bj.paper_params()
 # at joint damping ratio 0.6 smc-bs tracks T1-T4 on the elastic plant (at the default 0.3
@@ -78,6 +80,68 @@ def test_mixed_batch_meets_the_contract_on_the_elastic_plant(smc_bs_elastic):
             or not np.allclose(coarse.isv[0], ref["isv"][1], rtol=CONTRACT.rtol))
     assert np.all(np.isnan(out["error"][out["engine"] < 0]))
     assert np.all(out["error"][out["engine"] == 0] <= 1.0)
+
+
+FLOAT32 = Engine(dtype="float32")
+
+
+@pytest.fixture(scope="module")
+def float32_both_plants(smc_bs_elastic):
+    """The elastic batch again in single precision, and a rigid one: a computed-torque run
+    whose IAE is at solver-noise level (unloaded) and a loaded one that fails."""
+    members, _, ref = smc_bs_elastic
+    ctrl = bj.make_controller("smc-bs", PARAMS)
+    args = (bj.stack([m[0] for m in members]), ctrl, bj.stack([m[1] for m in members]),
+            bj.stack([m[2] for m in members]))
+    elastic = run_members(*args, engine=FLOAT32)
+    ctc = bj.make_controller("ctc", PARAMS)
+    g = ctc.default_gains(10.0, T1.start)
+    rigid_members = [bj.RigidPlant(PARAMS, 0.0), bj.RigidPlant(PARAMS, 0.816)]
+    rargs = (bj.stack(rigid_members), ctc, bj.stack([g, g]), bj.stack([T1, T1]))
+    rigid = run_members(*rargs, engine=FLOAT32)
+    rigid_ref = bj.run_stacked(*rargs, solver=TIGHT)
+    return members, elastic, ref, rigid, rigid_ref
+
+
+def test_float32_batch_meets_the_contract_on_both_plants(float32_both_plants):
+    # Single precision reports only what it verified against the float64 run at 2h
+    # (sim/_engine.py, 4.): every member within the contract of the rtol 1e-10 reference,
+    # the easy ones from the float32 run itself, the stiff one not.
+    members, elastic, ref, rigid, rigid_ref = float32_both_plants
+    _assert_meets_contract(elastic, ref, [m[3] for m in members])
+    _assert_meets_contract(rigid, rigid_ref, "rigid ctc, float32")
+    assert elastic["engine"][0] == 0  # easy: at the base step (float32, or float64 after it)
+    assert not elastic["float32"][1] and elastic["engine"][1] != 0  # stiff
+    assert not elastic["float32"][4] and elastic["engine"][4] == -1  # fails: adaptive
+    # the loaded one reaches the high singularity margin at 0.92 s, its float32 failure time
+    # 1.3e-4 s from the float64 one at 2h: not reported from float32
+    assert rigid["float32"].tolist() == [True, False] and rigid_ref["failure"][1] != 0
+    assert engine_labels(FLOAT32, rigid["engine"], rigid["float32"]) == ["fixed 2 ms float32",
+                                                                         "adaptive"]
+
+
+def test_float32_runs_differ_from_float64_ones(float32_both_plants):
+    # the single-precision path is really taken (a check that cannot fail otherwise): the
+    # rigid unloaded run's float32 IAE is not the float64 one
+    _, _, _, rigid, _ = float32_both_plants
+    ctc = bj.make_controller("ctc", PARAMS)
+    g = ctc.default_gains(10.0, T1.start)
+    double = run_members(bj.stack([bj.RigidPlant(PARAMS, 0.0)]), ctc, bj.stack([g]),
+                         bj.stack([T1]))
+    assert double["engine"][0] == 0 and not double["float32"].any()
+    assert rigid["float32"][0] and rigid["iae"][0, 0] != double["iae"][0, 0]
+
+
+def test_a_float32_member_does_not_depend_on_its_batch(float32_both_plants):
+    members, elastic, _, _, _ = float32_both_plants
+    ctrl = bj.make_controller("smc-bs", PARAMS)
+    order = [3, 0, 0, 2, 1]
+    other = run_members(bj.stack([members[i][0] for i in order]), ctrl,
+                        bj.stack([members[i][1] for i in order]),
+                        bj.stack([members[i][2] for i in order]), engine=FLOAT32)
+    for j, i in enumerate(order):
+        for k in ("iae", "isv", "failure", "t_end", "engine", "float32"):
+            np.testing.assert_array_equal(other[k][j], elastic[k][i], err_msg=f"member {i}, {k}")
 
 
 def test_exact_sign_runs_on_the_adaptive_path():
@@ -176,13 +240,19 @@ def test_check_accepts_within_the_contract_only():
     base = dict(iae=np.array([[1e-3, 2e-3]] * 4), isv=np.array([[10.0, 20.0]] * 4),
                 failure=np.zeros(4, np.int32), t_end=np.full(4, 2.0))
     other = {k: v.copy() for k, v in base.items()}
-    other["iae"][1, 0] *= 1 + 2e-3  # past rtol
-    other["isv"][2, 1] *= 1 + 5e-4  # within
+    other["iae"][1, 0] *= 1 + 5e-4  # within rtol, not within rtol / margin
+    other["isv"][2, 1] *= 1 + 2e-4  # within rtol / margin
     other["failure"][3] = 1  # a failure on one side only
     ok, ratio = step_doubling_check(base, other, CONTRACT)
+    assert CONTRACT.margin == 4.0
     assert ok.tolist() == [True, False, True, False]
     assert ratio[0] == 0.0
-    assert ratio[1] == pytest.approx(2e-6 / (1e-3 * 1e-3 + CONTRACT.iae_floor))
+    assert ratio[1] == pytest.approx(4 * 5e-7 / (1e-3 * 1e-3 + CONTRACT.iae_floor))
+    # without the margin the second one passes
+    plain = step_doubling_check(base, other, AccuracyContract(margin=1.0))[0]
+    assert plain.tolist() == [True, True, True, False]
+    with pytest.raises(bj.ConfigError):
+        AccuracyContract(margin=0.5)
     nan = {k: v.copy() for k, v in base.items()}
     nan["isv"][0, 0] = np.nan
     assert not step_doubling_check(nan, base, CONTRACT)[0][0]
@@ -212,7 +282,8 @@ def test_a_contract_without_failed_criteria_judges_failed_members_by_their_time(
 
 
 @pytest.mark.parametrize("bad", [dict(kind="fastest"), dict(dt=-1e-3), dict(dt=float("nan")),
-                                 dict(refinements=-1), dict(method="euler"), dict(lanes=0)])
+                                 dict(refinements=-1), dict(method="euler"), dict(lanes=0),
+                                 dict(dtype="float16"), dict(dtype="float32", kind="adaptive")])
 def test_bad_engine_settings_are_refused(bad):
     with pytest.raises(bj.ConfigError) as err:
         Engine(**bad)

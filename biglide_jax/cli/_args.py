@@ -19,7 +19,7 @@ from ..io._json import jsonable
 from ..io._plotting import FIGURE_FORMATS
 from ..model._params import load_params, paper_params
 from ..sim._closedloop import SOLVERS, STARTS
-from ..sim._engine import ENGINES, Engine
+from ..sim._engine import DTYPES, ENGINES, Engine
 from ..studies._simulate import FRICTIONS, MEASUREMENTS, PLANTS
 
 EPILOG_POSE = "Negative numbers need '=': --pose=-0.02,0.04 (argparse reads '-0.02' as an option otherwise)."
@@ -154,10 +154,15 @@ def add_engine_options(sp, default: str = "fast", dt: float = Engine.dt):
                          f"adaptive path (default {default})")
     sp.add_argument("--engine-dt", type=number, default=dt, metavar="S",
                     help=f"the fast engine's base step (default {dt:g} s)")
+    sp.add_argument("--dtype", default="float64", choices=list(DTYPES),
+                    help="the fast engine's precision (default float64). float32: each run's "
+                         "base-step integration in single precision, checked against the float64 "
+                         "run at twice the step (so its rounding is checked too); a run that misses "
+                         "the contract is run again in float64. Needs --engine fast")
 
 
 def engine_arg(args) -> Engine:
-    return Engine(kind=args.engine, dt=args.engine_dt)
+    return Engine(kind=args.engine, dt=args.engine_dt, dtype=args.dtype)
 
 
 def add_json_option(sp, help: str = "last stdout line: one JSON object"):

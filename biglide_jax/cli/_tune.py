@@ -112,7 +112,8 @@ def config_from_args(args, params) -> TuneConfig:
         omega_max=args.omega_max, strict=args.strict, tune_eps=args.tune_eps, eps=args.eps,
         eps_floor=args.eps_floor, eps_final=args.eps_anneal, switching_max=args.switching_max,
         steps=args.steps, lr=args.lr, optimizer=args.optimizer, b2=args.b2, schedule=args.schedule,
-        grad_mode=args.grad_mode, engine=args.engine, engine_dt=args.engine_dt, gradient=args.gradient,
+        grad_mode=args.grad_mode, engine=args.engine, engine_dt=args.engine_dt, engine_dtype=args.dtype,
+        gradient=args.gradient,
         checkpoint_every=args.checkpoint_every,
         capacity_iters=args.capacity_iters, exact_eval=not args.no_exact, compare=not args.no_compare,
     ).check()

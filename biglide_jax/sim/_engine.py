@@ -12,16 +12,25 @@ same arrays as :func:`~biglide_jax.sim.run_stacked`, the adaptive diffrax path, 
    the same compiled program, :func:`~biglide_jax.sim._fixedstep.integrate_uniform`,
    from start states solved once per member). For an explicit Runge-Kutta method of order :math:`p \ge 1` in its
    asymptotic range, :math:`C_h - C = O(h^p)`, so the difference
-   :math:`|C_h - C_{2h}| \approx (2^p - 1)\,|C_h - C|` bounds the error of the finer
-   result with a margin of :math:`2^p - 1` (31 for Tsit5). The member's result at
-   :math:`h` is *accepted* when, for each criterion :math:`C` (IAE_x, IAE_y, ISV_1,
-   ISV_2),
+   :math:`|C_h - C_{2h}| \approx (2^p - 1)\,|C_h - C|` would bound the error of the
+   finer result with a margin of :math:`2^p - 1` (31 for Tsit5). Not every member is in
+   that range at the steps used. On the runs of a sweep (perturbed plants, some linearly
+   unstable at the start and held by friction and the sliding law; samples 0-1,280 of
+   ``biglide sweep``'s defaults around the benchmark's parameters, 5,120 runs), 22 of
+   3,102 fixed-step results accepted on :math:`|C_h - C_{2h}| \le r|C_h| + a_C` were
+   outside the contract, by up to 4x: a sensitive loop's error need not shrink with the
+   step as the order says (one such run: 0.55 % off at 4 and at 2 ms alike, 4e-5 at 1
+   ms). The member's result at :math:`h` is therefore *accepted* when, for each
+   criterion :math:`C` (IAE_x, IAE_y, ISV_1, ISV_2),
 
-   .. math:: |C_h - C_{2h}| \le r\,|C_h| + a_C,
+   .. math:: m\,|C_h - C_{2h}| \le r\,|C_h| + a_C,
 
-   with :math:`r` = ``contract.rtol`` (1e-3) and :math:`a_C` an absolute floor for
-   criteria at solver-noise level (IAE of an unloaded rigid computed-torque run), and the
-   failure bits agree and the failure times differ by at most ``contract.t_tol`` (1e-5 s).
+   with the margin :math:`m` = ``contract.margin`` (4), :math:`r` = ``contract.rtol``
+   (1e-3) and :math:`a_C` an absolute floor for criteria at solver-noise level (IAE of an
+   unloaded rigid computed-torque run), and the failure bits agree and the failure times
+   differ by at most ``contract.t_tol`` (1e-5 s). With the margin no run of samples
+   0-512 and 768-1,280 (4,096 runs) was outside the contract; a margin of 2, or of 4 on
+   the relative part only, left 1-2 outside (BENCHMARKS.md, log row 69).
    A stiff member (a boundary layer past the method's stability limit, the exact sign)
    never passes: at :math:`2h` it blows up or its criteria jump.
 2. **Refinement.** A member that fails the check is run again at :math:`h/2` and checked
@@ -40,10 +49,22 @@ same arrays as :func:`~biglide_jax.sim.run_stacked`, the adaptive diffrax path, 
    :math:`C_{2h}` can agree with each other and not with the solution (measured: ISV 100
    times the converged one, both steps agreeing).
 
+4. **Single precision** (``dtype="float32"``). The run at :math:`h`, the one reported, is
+   integrated in float32 (state, constants and field; start states solved in float64),
+   the :math:`2h` run in float64, and the same check compares them. The difference then
+   holds the single-precision run's rounding error itself, not the difference of two
+   runs' rounding (rounding that both would share, such as that of the constants or of
+   the sample times, would cancel there), next to the truncation error the doubling
+   measures. A member that misses it is run again at :math:`h` in float64 and goes on as
+   in 1.-3.; ``float32`` says whose result was reported. Measured on the throughput
+   problem's gain rows: every run within the contract (IAE_y, 1e-6 m s, is off by up to
+   4 % in float32, under the 1e-7 m s floor), at 1.4-1.8x the float64 rate
+   (BENCHMARKS.md, log row 69).
+
 Every member reports which path gave its numbers (``engine``: 0 for :math:`h`, :math:`k`
-for :math:`h/2^k`, -1 for adaptive) and its step-doubling estimate (``error``: the
-largest :math:`|C_h - C_{2h}| / (r|C_h| + a_C)`, at most 1 when accepted; NaN when
-adaptive).
+for :math:`h/2^k`, -1 for adaptive; ``float32``: the base step's single-precision run)
+and its step-doubling estimate (``error``: the largest
+:math:`m|C_h - C_{2h}| / (r|C_h| + a_C)`, at most 1 when accepted; NaN when adaptive).
 
 **Determinism.** The fixed-step driver is elementwise along the batch and runs calls of
 ``lanes`` members per device (the last padded; a pass of few members in calls of 8 or
@@ -67,10 +88,13 @@ from ._fixedstep import integrate_uniform, start_states
 from ._jit import filter_jit
 from ._solver import SOLVERS, SolverConfig
 
-__all__ = ["ADAPTIVE", "ENGINES", "FAST", "AccuracyContract", "Engine", "as_engine", "engine_labels",
-           "run_members"]
+__all__ = ["ADAPTIVE", "DTYPES", "ENGINES", "FAST", "AccuracyContract", "Engine", "as_engine",
+           "engine_labels", "run_members"]
 
 ENGINES = ("fast", "adaptive")
+# The fast engine's precision of the reported run at the base step (module doc, 4.); the
+# 2h side of the check, the refinements and the adaptive path are float64 either way.
+DTYPES = {"float64": None, "float32": "float32"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,6 +104,9 @@ class AccuracyContract:
     ``iae_floor`` (m s) and ``isv_floor`` (N^2 s) are the absolute floors: an IAE under
     1e-7 m s is solver noise next to the 1e-5-1e-3 m s of tracking runs, and the ISV of
     any run that moves the robot is above 1e-2 N^2 s.
+
+    ``margin``: the step-doubling check accepts a difference of two steps within the
+    tolerance divided by it (module doc, 1.).
 
     ``failed_criteria`` False is for a caller that reports nothing of a failed member but
     its failure and failure time (the tuner, whose cost of a failed scenario is a function
@@ -92,12 +119,16 @@ class AccuracyContract:
     isv_floor: float = 1e-6
     t_tol: float = 1e-5
     failed_criteria: bool = True
+    margin: float = 4.0
 
     def __post_init__(self):
         for name in ("rtol", "iae_floor", "isv_floor", "t_tol"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
                 raise ConfigError(f"accuracy contract {name} = {v!r} must be a finite number >= 0")
+        if not (isinstance(self.margin, (int, float)) and np.isfinite(self.margin)
+                and self.margin >= 1):
+            raise ConfigError(f"accuracy contract margin = {self.margin!r} must be a finite number >= 1")
         if not isinstance(self.failed_criteria, bool):
             raise ConfigError(f"accuracy contract failed_criteria = {self.failed_criteria!r} must be "
                               "True or False")
@@ -114,7 +145,9 @@ class Engine:
     ``method`` and ``dt`` are the fast engine's Runge-Kutta method and base step (Tsit5,
     2 ms: most tracking runs pass at the first level); ``refinements`` is how many times a
     member is re-run at half the step before it falls back to the adaptive path;
-    ``lanes`` the members per device per call.
+    ``lanes`` the members per device per call; ``dtype`` "float32" runs the reported
+    base-step run in single precision, checked against the float64 ``2h`` run (module
+    doc, 4.).
     """
 
     kind: str = "fast"
@@ -123,6 +156,7 @@ class Engine:
     refinements: int = 2
     lanes: int = 256
     contract: AccuracyContract = AccuracyContract()
+    dtype: str = "float64"
 
     def __post_init__(self):
         if self.kind not in ENGINES:
@@ -136,6 +170,11 @@ class Engine:
             raise ConfigError(f"refinements = {self.refinements!r} must be an integer in 0..6")
         if not (isinstance(self.lanes, int) and self.lanes >= 1):
             raise ConfigError(f"lanes = {self.lanes!r} must be a positive integer")
+        if self.dtype not in DTYPES:
+            raise ConfigError(f"unknown engine dtype {self.dtype!r}; allowed: {', '.join(DTYPES)}")
+        if self.dtype != "float64" and self.kind != "fast":
+            raise ConfigError(f"dtype {self.dtype!r} is the fast engine's: the adaptive path runs "
+                              "in float64 (use the fast engine, or dtype 'float64')")
 
 
 FAST = Engine()
@@ -219,11 +258,13 @@ def _start_pass(args, controller, start, lanes):
     return tuple(np.concatenate([np.asarray(o[i])[:m] for m, o in outs]) for i in range(3))
 
 
-def _fixed_pass(args, starts, members, controller, method, n_steps, lanes, progress=None):
+def _fixed_pass(args, starts, members, controller, method, n_steps, lanes, progress=None,
+                dtype=None):
     """The ``members`` (indices) of ``args = (plants, gains, trajectories)`` (stacked,
-    NumPy) from their ``starts``, in ``n_steps`` equal steps over the horizon."""
+    NumPy) from their ``starts``, in ``n_steps`` equal steps over the horizon (in
+    ``dtype``, None: float64)."""
     outs = _per_device(lambda ctrl, p, g, t, x0, c0, f0: _pass_jit(p, ctrl, g, t, x0, c0, f0, method,
-                                                                   np.int32(n_steps)),
+                                                                   np.int32(n_steps), dtype),
                        args + tuple(starts), members, controller, lanes)
     got = {k: np.concatenate([np.asarray(getattr(o, k))[:m] for m, o in outs]) for k in METRIC_KEYS}
     if progress is not None:
@@ -231,12 +272,15 @@ def _fixed_pass(args, starts, members, controller, method, n_steps, lanes, progr
     return got
 
 
-def engine_labels(engine, levels) -> list[str]:
-    """Each member's ``engine`` code as text: "fixed 2 ms" (the step that was verified),
-    or "adaptive"."""
+def engine_labels(engine, levels, float32=None) -> list[str]:
+    """Each member's ``engine`` code as text: "fixed 2 ms" (the step that was verified;
+    "fixed 2 ms float32" where ``float32``, run_members' array of that name, says the
+    single-precision run was), or "adaptive"."""
     eng = as_engine(engine)
-    return ["adaptive" if int(v) < 0 else f"fixed {eng.dt * 1e3 / 2 ** int(v):g} ms"
-            for v in np.asarray(levels)]
+    single = np.zeros(len(np.asarray(levels)), bool) if float32 is None else np.asarray(float32)
+    return ["adaptive" if int(v) < 0
+            else f"fixed {eng.dt * 1e3 / 2 ** int(v):g} ms" + (" float32" if s else "")
+            for v, s in zip(np.asarray(levels), single)]
 
 
 def _take(tree, idx):
@@ -250,7 +294,7 @@ def step_doubling_check(fine, coarse, contract: AccuracyContract):
     only their sums over the axes, those sums (k = 1)."""
     dt = np.abs(np.asarray(fine["t_end"]) - np.asarray(coarse["t_end"]))
     with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
-        ratio = np.maximum(*(
+        ratio = contract.margin * np.maximum(*(
             np.max(np.abs(np.asarray(fine[k]) - np.asarray(coarse[k]))
                    / (contract.rtol * np.abs(np.asarray(fine[k])) + floor), axis=1)
             for k, floor in (("iae", contract.iae_floor), ("isv", contract.isv_floor))))
@@ -288,6 +332,7 @@ def run_members(plants, controller, gains, trajectories, *, engine="fast",
         n = len(out["failure"])
         out["engine"] = np.full(n, -1, np.int32)
         out["error"] = np.full(n, np.nan)
+        out["float32"] = np.zeros(n, bool)
         return out
 
     n = int(jax.tree.leaves(plants)[0].shape[0])
@@ -299,15 +344,28 @@ def run_members(plants, controller, gains, trajectories, *, engine="fast",
     # Level k runs n_coarse 2^(k+1) equal steps (at most dt at level 0); level -1, the
     # coarse side of the first check, n_coarse.
     n_coarse = max(1, int(np.ceil(horizon / (2.0 * eng.dt) - 1e-9)))
-    run = lambda level, members, bar=None: _fixed_pass(
-        args, starts, members, controller, eng.method, n_coarse * 2 ** (level + 1), eng.lanes, bar)
+    run = lambda level, members, bar=None, dtype=None: _fixed_pass(
+        args, starts, members, controller, eng.method, n_coarse * 2 ** (level + 1), eng.lanes, bar,
+        dtype)
     every = np.arange(n)
     coarse = run(-1, every)
-    fine = run(0, every, progress)
-    out = {k: np.array(fine[k]) for k in METRIC_KEYS}
+    fine = run(0, every, progress, DTYPES[eng.dtype])
     ok, err = step_doubling_check(fine, coarse, eng.contract)
+    single = ok.copy() if eng.dtype == "float32" else np.zeros(n, bool)
+    redo = np.flatnonzero(~ok & _refinable(fine, coarse)) if eng.dtype == "float32" else []
+    if len(redo):
+        # Those the single-precision run did not verify start again from the float64 run
+        # at h (module doc, 4.); one that failed at both steps goes to the adaptive path
+        # below, as in float64.
+        again = run(0, redo)
+        ok_again, err_again = step_doubling_check(again, _take(coarse, redo), eng.contract)
+        for k in METRIC_KEYS:
+            fine[k][redo] = again[k]
+        ok[redo], err[redo] = ok_again, err_again
+    out = {k: np.array(fine[k]) for k in METRIC_KEYS}
     out["engine"] = np.where(ok, 0, -1).astype(np.int32)
     out["error"] = err.copy()
+    out["float32"] = single
 
     # Members not yet verified, and their last result (the coarse side of the next check);
     # those that failed at both steps go to the adaptive path (module doc, 2.).

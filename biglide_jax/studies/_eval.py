@@ -225,7 +225,7 @@ def evaluate(controller: str, table: GainTable, *, trajectories=("T1", "T2", "T3
             timer.update(blocks[b][1] - blocks[b][0])
     if n:
         out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-    labels = engine_labels(engine, out["engine"]) if n else []
+    labels = engine_labels(engine, out["engine"], out["float32"]) if n else []
     seconds = time.perf_counter() - t0
 
     result_rows = []

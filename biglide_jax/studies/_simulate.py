@@ -126,5 +126,5 @@ def simulate(controller: str = "smc-bs", trajectory: str | AbstractTrajectory = 
     return SimResult(controller=controller, iae=r["iae"][0], isv=r["isv"][0],
                      stable=code == 0, failure=failure_reason(code), t_end=float(r["t_end"][0]),
                      gains=g.as_dict(), poles=ctrl.poles(g, traj.start),
-                     engine=engine_labels(engine, r["engine"])[0], **series)
+                     engine=engine_labels(engine, r["engine"], r["float32"])[0], **series)
 

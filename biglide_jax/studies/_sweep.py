@@ -306,7 +306,7 @@ def sweep_chunk(task: SweepTask, lo: int, hi: int) -> dict:
     frame["stable"] = ok
     frame["failure"] = [failure_reason(f) for f in res["failure"]]
     frame["t_end"] = res["t_end"]
-    frame["engine"] = engine_labels(task.engine, res["engine"])
+    frame["engine"] = engine_labels(task.engine, res["engine"], res["float32"])
     return frame
 
 

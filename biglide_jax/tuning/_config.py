@@ -26,7 +26,7 @@ from ..controllers import (
 from ..model._params import paper_params
 from ..studies._simulate import FRICTIONS, MEASUREMENTS, PLANTS
 from ..trajectories._trajectories import paper_trajectory
-from ..sim._engine import ENGINES
+from ..sim._engine import DTYPES, ENGINES
 from ._objective import (
     AGGREGATIONS, DEFAULT_CVAR_ALPHA, DEFAULT_FAIL_PENALTY, DEFAULT_IAE_WEIGHT,
     DEFAULT_SURVIVAL_WEIGHT, DEFAULT_TEMPERATURE, NORMALISATIONS, TUNE_ENGINE, Objective, Scenario,
@@ -86,6 +86,7 @@ class TuneConfig:
     grad_mode: str = "reverse"
     engine: str = "fast"  # every value: the steps', the evaluations', the baselines'
     engine_dt: float = TUNE_ENGINE.dt
+    engine_dtype: str = "float64"  # the engine's values (sim/_engine.py, 4.); gradients float64
     # The steps' gradients: "adaptive" (diffrax, grad_mode) or "fast" (fixed steps, the
     # continuous adjoint; tuning/_optimise.py). Adaptive by default: at the default
     # problem the fast gradient (1 ms steps, which the contract needs) costs 110 ms
@@ -103,7 +104,7 @@ class TuneConfig:
                 (self.objective, "objective", AGGREGATIONS), (self.normalise, "normalisation", NORMALISATIONS),
                 (self.optimizer, "optimizer", OPTIMIZERS), (self.schedule, "schedule", SCHEDULES),
                 (self.grad_mode, "gradient mode", GRAD_MODES), (self.engine, "engine", ENGINES),
-                (self.gradient, "gradient", GRADIENTS)):
+                (self.gradient, "gradient", GRADIENTS), (self.engine_dtype, "engine dtype", DTYPES)):
             if value not in allowed:
                 raise ConfigError(f"unknown {what} {value!r}; allowed: {', '.join(allowed)}")
         if self.controller not in FAMILIES:
@@ -115,6 +116,9 @@ class TuneConfig:
         if self.gradient == "fast" and self.engine != "fast":
             raise ConfigError("the fast gradient needs the fast engine: drop --engine adaptive or "
                               "--gradient fast")
+        if self.engine_dtype != "float64" and self.engine != "fast":
+            raise ConfigError(f"--dtype {self.engine_dtype} is the fast engine's: drop --engine "
+                              "adaptive or --dtype")
         if not (isinstance(self.engine_dt, (int, float)) and math.isfinite(self.engine_dt)
                 and 0 < self.engine_dt <= 0.01):
             raise ConfigError(f"engine step {self.engine_dt!r} s must be a number in (0, 0.01]")
@@ -206,7 +210,8 @@ def build_problem(config: TuneConfig, params=None, *, references=None) -> Proble
                     temperature=config.temperature, cvar_alpha=config.cvar_alpha,
                     fail_penalty=config.fail_penalty, survival_weight=config.survival_weight,
                     normalise=config.normalise, omega=config.omega, references=references,
-                    engine=dataclasses.replace(TUNE_ENGINE, kind=config.engine, dt=config.engine_dt))
+                    engine=dataclasses.replace(TUNE_ENGINE, kind=config.engine, dt=config.engine_dt,
+                                               dtype=config.engine_dtype))
     # Start at pole placement (for a pose-dependent family at the parameterisation's reference
     # pose, made feasible at every start pose); eps as set.
     g0 = param.initial_gains(config.omega)
