@@ -70,6 +70,9 @@ def test_modes_map_prints_table(capsys, tmp_path):
     (["simulate", "--omega", "20"], "omega_r/2"),
     (["simulate", "--dm", "-0.2"], "payload"),
     (["reproduce", "--tuned", "no/such/dir"], "does not exist"),
+    (["simulate", "--dtype", "float32", "--engine", "adaptive"], "needs the fast engine"),
+    (["reproduce", "--dtype", "float32"], "needs the fast engine"),
+    (["tune", "--dtype", "float32", "--engine", "adaptive"], "fast engine"),
 ])
 def test_bad_input_exits_2_with_message(argv, pattern, capsys):
     assert main(argv) == 2
@@ -94,6 +97,18 @@ def test_simulate_json_interface(capsys, tmp_path):
     assert data["stable"] is True and data["failure"] == ""
     assert (tmp_path / "f.png").stat().st_size > 1000
     assert (tmp_path / "s.csv").read_text().startswith("t,x,y,x_ref,y_ref,Gamma_1,Gamma_2")
+
+
+def test_simulate_in_float32_says_so(capsys):
+    # the rigid unloaded ctc run is verified from its single-precision run (sim/_engine.py, 4.)
+    argv = ["simulate", "--plant", "rigid", "--controller", "ctc", "--trajectory", "T1", "--json"]
+    assert main(argv + ["--dtype", "float32"]) == 0
+    single = _last_json(capsys)
+    assert main(argv) == 0
+    double = _last_json(capsys)
+    assert single["engine"] == "fixed 2 ms float32" and double["engine"] == "fixed 2 ms"
+    assert single["iae_x"] != double["iae_x"]
+    assert single["isv_1"] == pytest.approx(double["isv_1"], rel=1e-4)
 
 
 def test_simulate_failure_reported_not_crashing(capsys):

@@ -173,8 +173,8 @@ class Engine:
         if self.dtype not in DTYPES:
             raise ConfigError(f"unknown engine dtype {self.dtype!r}; allowed: {', '.join(DTYPES)}")
         if self.dtype != "float64" and self.kind != "fast":
-            raise ConfigError(f"dtype {self.dtype!r} is the fast engine's: the adaptive path runs "
-                              "in float64 (use the fast engine, or dtype 'float64')")
+            raise ConfigError(f"dtype {self.dtype!r} needs the fast engine (--engine fast): the "
+                              "adaptive path runs in float64")
 
 
 FAST = Engine()
