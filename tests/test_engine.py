@@ -144,6 +144,33 @@ def test_a_float32_member_does_not_depend_on_its_batch(float32_both_plants):
             np.testing.assert_array_equal(other[k][j], elastic[k][i], err_msg=f"member {i}, {k}")
 
 
+# A sweep run (biglide sweep's default sampling around P06, sample 233, T1) that the
+# check without its margin accepted at 2 ms although 2 and 4 ms were both 0.55 % off in
+# IAE_x (BENCHMARKS.md, log row 69): a payload of 0.52 kg, linearly unstable at the start.
+SENSITIVE = dict(m=0.03134128482446093, m1=0.8022945459869272, m2=0.8464315139967948,
+                 ms1=0.004201649964021089, ms2=0.004235465443577546, J1=0.0002116837265910183,
+                 J2=0.00023948062476272374, m_a=0.36150237303783883, k_t=208.53040984721153,
+                 Gfs=0.28295700447678457, Gfc=0.18863800298452305, b=0.2344854177743091,
+                 b_t=7.789587298445797)
+SENSITIVE_DM = 0.5151219156681213  # (so sensitive that 6 digits of these lose the effect)
+
+
+def test_a_sensitive_run_is_not_accepted_on_two_steps_that_agree_and_are_wrong():
+    ctrl = bj.make_controller("smc-bs", P06)
+    g = ctrl.default_gains(10.0, T1.start)
+    args = (bj.stack([bj.ElasticPlant(P06.replace(**SENSITIVE), SENSITIVE_DM)]), ctrl, bj.stack([g]),
+            bj.stack([T1]))
+    ref = bj.run_stacked(*args, solver=TIGHT)
+    out = run_members(*args)
+    _assert_meets_contract(out, ref, "sensitive run")
+    assert out["engine"][0] != 0
+    # without the margin it is accepted at the base step, outside the contract
+    plain = run_members(*args, engine=Engine(contract=AccuracyContract(margin=1.0)))
+    assert plain["engine"][0] == 0
+    with pytest.raises(AssertionError):
+        _assert_meets_contract(plain, ref, "sensitive run, no margin")
+
+
 def test_exact_sign_runs_on_the_adaptive_path():
     # A discontinuous law is not verifiable by step doubling (module doc of sim/_engine.py):
     # its members go to the adaptive path, bit for bit what run_stacked gives. (There the
