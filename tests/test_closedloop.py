@@ -118,7 +118,9 @@ CONVERGENCE_CASES = {
 }
 
 
-@pytest.mark.parametrize("case", list(CONVERGENCE_CASES))
+# ctc in the slow run (13 s): the elastic plant is converged by default under smc-bs
+@pytest.mark.parametrize("case", [pytest.param(c, marks=pytest.mark.slow) if c.startswith("ctc-") else c
+                                  for c in CONVERGENCE_CASES])
 def test_criteria_converge_when_tolerances_halve(case):
     name, make_plant, tname = CONVERGENCE_CASES[case]
     traj = bj.paper_trajectory(tname)  # the full 2 s horizon
@@ -281,8 +283,9 @@ def test_gradients_match_finite_differences(name):
     _assert_grad_close(rev, fwd, v, 1e-9, f"{name} jacrev vs jacfwd")
 
 
-# vmapped fixed-step gradients: all marked slow (the default run checks vmapped
-# gradients with adaptive steps below, the harder case); run with -m slow.
+# vmapped fixed-step gradients: all marked slow, as are the vmapped adaptive ones below
+# (44 s for one law); the default run checks a vmapped adaptive reverse gradient, the
+# tuner's, against finite differences (tests/test_tuning.py). Run with -m slow.
 @pytest.mark.parametrize("name", _params_with_default({}))
 def test_vmapped_gradients_equal_unbatched_and_fd(name):
     """jax.vmap over 3 gain sets: each member's gradient is its unbatched gradient and FD."""
@@ -301,7 +304,7 @@ def test_vmapped_gradients_equal_unbatched_and_fd(name):
     assert np.max(np.abs(vrev[1] - vrev[0])) > 1e-3 * np.max(np.abs(vrev[0]))
 
 
-@pytest.mark.parametrize("name,mode", _params_with_default({"pid-joint": ("rev",)}, "rev", "fwd"))
+@pytest.mark.parametrize("name,mode", _params_with_default({}, "rev", "fwd"))
 def test_vmapped_adaptive_gradients_equal_unbatched(name, mode):
     """Adaptive steps (rtol 1e-10): vmapped gradients equal the unbatched ones.
 
@@ -565,6 +568,7 @@ def test_equilibrium_start_with_a_steep_boundary_layer():
         assert -1e-3 < dy < 0.0, (eps, dy)
 
 
+@pytest.mark.slow  # 10 s; rk4 is checked against diffrax's rk4 by default (test_fixedstep.py) and for accuracy by the benchmark
 def test_rk4_fixed_step_matches_tsit5():
     """``SolverConfig(solver="rk4", dt=...)`` is documented; it must run and be accurate."""
     traj = SHORT_T1

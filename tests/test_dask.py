@@ -110,6 +110,7 @@ def test_cluster_sweep_is_byte_identical(client, reference, tmp_path):
     assert sorted(manifest["chunks"]) == sorted(reference["chunks"])
 
 
+@pytest.mark.slow  # 20 s; the cluster path (tasks, ordering, bytes) is checked by default on the sweep above
 def test_cluster_eval_is_byte_identical(client, tmp_path):
     table = parse_gain_table(EVAL_TABLE, CONTROLLER)
     kw = dict(trajectories=("T2", "T3"), dms=(0.0, 0.4), plant="rigid")

@@ -384,10 +384,10 @@ def test_recommendation_picks_the_stable_controller_with_least_iae():
 # --------------------------------------------------------------------------------------
 # the fixed-step batch driver runs the new laws as diffrax does
 # --------------------------------------------------------------------------------------
-# composite in the slow run (cascade shares its joint-level machinery; the default run
-# stays under 10 minutes); both are compared with the NumPy reference model by default
-@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n == "composite" else n
-                                  for n in NEW])
+# both in the slow run (29 s each; the driver composes the same ClosedLoop.field for every
+# law, and is checked against diffrax by default for smc-bs and pid-joint in
+# tests/test_fixedstep.py); both laws are compared with the NumPy reference model by default
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) for n in NEW])
 def test_batched_rollout_equals_vmapped_rollout(name):
     """``bj.batched_rollout`` (batch-last rows, fixed Tsit5 steps) against ``jax.vmap`` of
     ``bj.rollout`` with the same fixed-step solver, three gain sets, ``both`` and a payload."""

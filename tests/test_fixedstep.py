@@ -125,9 +125,12 @@ def _gain_set(ctrl, traj, n):
                      for s in scale])
 
 
-# ctc in the slow run: its field is the model-based one of pid-op and smc-bs, and the
-# fixed-step driver runs it in test_engine.py (the default run stays under 10 minutes)
-@pytest.mark.parametrize("cname", ["smc-bs", pytest.param("ctc", marks=pytest.mark.slow), "pid-joint"])
+# smc-bs by default; ctc (the model-based field of pid-op and smc-bs, run on the fixed-step
+# driver in test_engine.py) and pid-joint (the joint-level laws, checked against the NumPy
+# reference model in test_reference_loops.py) in the slow run: the default run stays under
+# 10 minutes on 2 cores
+@pytest.mark.parametrize("cname", ["smc-bs", pytest.param("ctc", marks=pytest.mark.slow),
+                                   pytest.param("pid-joint", marks=pytest.mark.slow)])
 def test_batched_rollout_equals_vmapped_rollout(cname):
     plant = bj.ElasticPlant(P06, 0.0)
     ctrl = bj.make_controller(cname, PARAMS)
@@ -195,8 +198,10 @@ def test_partial_last_step_and_max_steps():
     np.testing.assert_allclose(got.t_end, want.t_end, rtol=1e-9)
 
 
-def test_generic_fallback_path_reference():
-    """A Path reference has no fused form: the modular field runs in the same driver."""
+@pytest.mark.slow  # 13-16 s; a Path's rows are the same code under diffrax (test_trajectories.py)
+def test_path_reference_in_the_driver():
+    """A Path reference (a user's function of time) in the batch-last driver: the same
+    rollout as diffrax's."""
     plant = bj.ElasticPlant(P06, 0.0)
     ctrl = bj.make_controller("smc-bs", PARAMS)
     traj = bj.Path(lambda t: jnp.stack([-0.04 + 0.1 * t, 0.025 + 0.01 * t]), horizon=0.3)
@@ -206,6 +211,7 @@ def test_generic_fallback_path_reference():
     _assert_same(got, want)
 
 
+@pytest.mark.slow  # 18 s; a dispatch to vmapped_rollout, whose own tests run by default
 def test_adaptive_solver_falls_back_to_vmap():
     plant = bj.RigidPlant(PARAMS, 0.1)
     ctrl = bj.make_controller("smc-bs", PARAMS)
@@ -217,7 +223,12 @@ def test_adaptive_solver_falls_back_to_vmap():
     _assert_same(got, want, rtol=1e-12)
 
 
-def test_gradients_equal_diffrax_rollout_gradients():
+# slow (44 s for reverse mode, 10 s more for forward): the default run checks the driver's
+# gradient as the tuner takes it (the continuous adjoint, against the adaptive gradient,
+# tests/test_tuning.py) and the adaptive gradient against finite differences
+@pytest.mark.slow
+@pytest.mark.parametrize("mode", ["rev", "fwd"])
+def test_gradients_equal_diffrax_rollout_gradients(mode):
     plant = bj.ElasticPlant(P06, 0.0)
     ctrl = bj.make_controller("smc-bs", PARAMS)
     g = ctrl.default_gains(10.0, SHORT.start)
@@ -237,12 +248,10 @@ def test_gradients_equal_diffrax_rollout_gradients():
         r = bj.rollout(plant, ctrl, unflat(v), SHORT, solver=FIXED)
         return jnp.sum(r.iae) + 1e-3 * jnp.sum(r.isv)
 
-    rev = np.asarray(jax.jit(jax.grad(fast))(v0))
-    fwd = np.asarray(jax.jit(jax.jacfwd(fast))(v0))
+    got = np.asarray(jax.jit(jax.grad(fast) if mode == "rev" else jax.jacfwd(fast))(v0))
     ref = np.asarray(jax.jit(jax.grad(slow))(v0))
     scale = np.max(np.abs(ref))
-    np.testing.assert_allclose(rev, ref, rtol=1e-7, atol=1e-9 * scale)
-    np.testing.assert_allclose(fwd, ref, rtol=1e-7, atol=1e-9 * scale)
+    np.testing.assert_allclose(got, ref, rtol=1e-7, atol=1e-9 * scale)
 
 
 def _adjoint_problem(kind):
@@ -349,6 +358,7 @@ def test_continuous_adjoint_jacobian_and_transpose_paths_agree(monkeypatch):
         np.testing.assert_allclose(other[:2], grads[limit][0][:2], rtol=1e-12, atol=0)
 
 
+@pytest.mark.slow  # 16 s; float32 on this driver runs by default under the engine, against the reference (test_engine.py)
 def test_float32_runs_and_stays_close():
     plant = bj.ElasticPlant(P06, 0.0)
     ctrl = bj.make_controller("smc-bs", PARAMS)

@@ -2,6 +2,7 @@
 
 import jax
 import numpy as np
+import pytest
 
 import biglide_jax as bj
 from biglide_jax.sim import _batch, _jit
@@ -27,20 +28,22 @@ def _members(n):
     return stacked(bj.ElasticPlant(p, 0.3)), ctrl, gains, stacked(traj)
 
 
-def test_region_copies_leave_every_result_bit_for_bit():
+# the row-state programs are those whose speed rests on the option (log row 62); the array
+# layout's in the slow run (18 s)
+@pytest.mark.parametrize("layout", ["rows", pytest.param("arrays", marks=pytest.mark.slow)])
+def test_region_copies_leave_every_result_bit_for_bit(layout):
     """The option changes which buffers XLA copies, never the arithmetic: both layouts'
     programs give the same rollouts with and without it, time series included, for
     members that run the whole horizon and members that fail (the elastic plant at the
     paper's damping ratio 0.3 is unstable under smc-bs for some of these gains)."""
     args = _members(6)
-    for layout in ("rows", "arrays"):
-        kw = dict(start="equilibrium", sample_rate=None, solver=bj.SolverConfig(), n_save=20,
-                  layout=layout)
-        _, _, traced = _jit._split(args, kw)
-        lowered = _batch._VMAPPED[layout].lower(*args, **kw)
-        with_option = lowered.compile({REGION: True})(traced)
-        without = lowered.compile({REGION: False})(traced)
-        for a, b in zip(jax.tree.leaves(with_option), jax.tree.leaves(without)):
-            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-        failed = np.asarray(with_option.failure) != 0
-        assert failed.any() and not failed.all()
+    kw = dict(start="equilibrium", sample_rate=None, solver=bj.SolverConfig(), n_save=20,
+              layout=layout)
+    _, _, traced = _jit._split(args, kw)
+    lowered = _batch._VMAPPED[layout].lower(*args, **kw)
+    with_option = lowered.compile({REGION: True})(traced)
+    without = lowered.compile({REGION: False})(traced)
+    for a, b in zip(jax.tree.leaves(with_option), jax.tree.leaves(without)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    failed = np.asarray(with_option.failure) != 0
+    assert failed.any() and not failed.all()

@@ -189,8 +189,11 @@ def _compare(name, lib, ref, rtol):
             f"{name}[{i}]: library {lib[i]:.10g}, SciPy reference {ref[i]:.10g}")
 
 
+# T1 by default; the short move (the same code on another quintic) in the slow run, where
+# tests/test_reference_loops.py checks every law on both plants against the reference model
 CASES = [
-    pytest.param(law, traj, dm, start, id=f"{law}-{traj}-dm{dm}-{start}")
+    pytest.param(law, traj, dm, start, id=f"{law}-{traj}-dm{dm}-{start}",
+                 marks=pytest.mark.slow if traj == "move" else ())
     for law in ("ctc", "smc-bs")
     for traj in ("T1", "move")
     for dm in (0.0, 0.3)

@@ -48,15 +48,21 @@ def _run(cache):
 
 
 def test_a_stored_program_gives_the_traced_one_bit_for_bit(tmp_path):
-    first, second, off = _run(tmp_path), _run(tmp_path), _run("off")
+    first, second = _run(tmp_path), _run(tmp_path)
     assert first["stats"]["loaded"] == 0 and first["stats"]["stored"] >= 3
     # the second run traces nothing: the rollout, the start states and the fixed-step pass
     assert second["stats"]["traced"] == 0 and second["stats"]["loaded"] == first["stats"]["stored"]
-    assert off["stats"] == {"loaded": 0, "stored": 0, "traced": 0}  # no compilation cache: no store
-    assert first["vmapped"] == second["vmapped"] == off["vmapped"]
-    assert first["engine"] == second["engine"] == off["engine"]
-    assert off["vmapped"][3][-1] != 0  # the zeta 0.3 member fails: the flags went through too
+    assert first["vmapped"] == second["vmapped"]
+    assert first["engine"] == second["engine"]
+    assert first["vmapped"][3][-1] != 0  # the zeta 0.3 member fails: the flags went through too
     assert len(list((tmp_path / "biglide-traced").glob("*.exported"))) == first["stats"]["stored"]
+
+
+@pytest.mark.slow  # a third process (22 s); the store's own numbers are checked above
+def test_without_a_cache_nothing_is_stored_and_the_numbers_are_the_same(tmp_path):
+    stored, off = _run(tmp_path), _run("off")
+    assert off["stats"] == {"loaded": 0, "stored": 0, "traced": 0}
+    assert stored["vmapped"] == off["vmapped"] and stored["engine"] == off["engine"]
 
 
 class UserPart:
