@@ -385,8 +385,8 @@ def test_recommendation_picks_the_stable_controller_with_least_iae():
 # the fixed-step batch driver runs the new laws as diffrax does
 # --------------------------------------------------------------------------------------
 # both in the slow run (29 s each; the driver composes the same ClosedLoop.field for every
-# law, and is checked against diffrax by default for smc-bs and pid-joint in
-# tests/test_fixedstep.py); both laws are compared with the NumPy reference model by default
+# law, and is checked against diffrax by default for smc-bs in tests/test_fixedstep.py);
+# both laws are compared with the NumPy reference model by default
 @pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) for n in NEW])
 def test_batched_rollout_equals_vmapped_rollout(name):
     """``bj.batched_rollout`` (batch-last rows, fixed Tsit5 steps) against ``jax.vmap`` of

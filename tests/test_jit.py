@@ -32,8 +32,8 @@ def _members(n):
 # layout's in the slow run (18 s)
 @pytest.mark.parametrize("layout", ["rows", pytest.param("arrays", marks=pytest.mark.slow)])
 def test_region_copies_leave_every_result_bit_for_bit(layout):
-    """The option changes which buffers XLA copies, never the arithmetic: both layouts'
-    programs give the same rollouts with and without it, time series included, for
+    """The option changes which buffers XLA copies, never the arithmetic: a layout's
+    program gives the same rollouts with and without it, time series included, for
     members that run the whole horizon and members that fail (the elastic plant at the
     paper's damping ratio 0.3 is unstable under smc-bs for some of these gains)."""
     args = _members(6)
