@@ -58,8 +58,10 @@ same arrays as :func:`~biglide_jax.sim.run_stacked`, the adaptive diffrax path, 
    measures. A member that misses it is run again at :math:`h` in float64 and goes on as
    in 1.-3.; ``float32`` says whose result was reported. Measured on the throughput
    problem's gain rows: every run within the contract (IAE_y, 1e-6 m s, is off by up to
-   4 % in float32, under the 1e-7 m s floor), at 1.4-1.8x the float64 rate
-   (BENCHMARKS.md, log row 69).
+   4 % in float32, under the 1e-7 m s floor). The float32 run itself takes half the time
+   of the float64 one, but with the check's margin most of those rows' float32 IAE_y
+   misses and is rerun, so ``biglide eval`` printed 1,916-2,210 rollouts/s against
+   2,087-2,623 in float64 (BENCHMARKS.md, log row 69; 1,982 against 2,428 in row 70).
 
 Every member reports which path gave its numbers (``engine``: 0 for :math:`h`, :math:`k`
 for :math:`h/2^k`, -1 for adaptive; ``float32``: the base step's single-precision run)

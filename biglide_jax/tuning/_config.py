@@ -26,7 +26,7 @@ from ..controllers import (
 from ..model._params import paper_params
 from ..studies._simulate import FRICTIONS, MEASUREMENTS, PLANTS
 from ..trajectories._trajectories import paper_trajectory
-from ..sim._engine import DTYPES, ENGINES
+from ..sim._engine import ENGINES, Engine
 from ._objective import (
     AGGREGATIONS, DEFAULT_CVAR_ALPHA, DEFAULT_FAIL_PENALTY, DEFAULT_IAE_WEIGHT,
     DEFAULT_SURVIVAL_WEIGHT, DEFAULT_TEMPERATURE, NORMALISATIONS, TUNE_ENGINE, Objective, Scenario,
@@ -97,6 +97,12 @@ class TuneConfig:
     exact_eval: bool = True
     compare: bool = True  # CMA-ES and random search (one seed each) at the tuner's budget
 
+    def engine_settings(self) -> Engine:
+        """The engine of every value the tuner reports: the tuner's contract
+        (``TUNE_ENGINE``) with this configuration's kind, base step and precision."""
+        return dataclasses.replace(TUNE_ENGINE, kind=self.engine, dt=self.engine_dt,
+                                   dtype=self.engine_dtype)
+
     def check(self):
         for value, what, allowed in (
                 (self.controller, "controller", CONTROLLERS), (self.plant, "plant", PLANTS),
@@ -104,7 +110,7 @@ class TuneConfig:
                 (self.objective, "objective", AGGREGATIONS), (self.normalise, "normalisation", NORMALISATIONS),
                 (self.optimizer, "optimizer", OPTIMIZERS), (self.schedule, "schedule", SCHEDULES),
                 (self.grad_mode, "gradient mode", GRAD_MODES), (self.engine, "engine", ENGINES),
-                (self.gradient, "gradient", GRADIENTS), (self.engine_dtype, "engine dtype", DTYPES)):
+                (self.gradient, "gradient", GRADIENTS)):
             if value not in allowed:
                 raise ConfigError(f"unknown {what} {value!r}; allowed: {', '.join(allowed)}")
         if self.controller not in FAMILIES:
@@ -116,12 +122,10 @@ class TuneConfig:
         if self.gradient == "fast" and self.engine != "fast":
             raise ConfigError("the fast gradient needs the fast engine: drop --engine adaptive or "
                               "--gradient fast")
-        if self.engine_dtype != "float64" and self.engine != "fast":
-            raise ConfigError(f"--dtype {self.engine_dtype} is the fast engine's: drop --engine "
-                              "adaptive or --dtype")
         if not (isinstance(self.engine_dt, (int, float)) and math.isfinite(self.engine_dt)
                 and 0 < self.engine_dt <= 0.01):
             raise ConfigError(f"engine step {self.engine_dt!r} s must be a number in (0, 0.01]")
+        self.engine_settings()  # the engine checks its own dtype and kind together
         if not (0.0 < self.b2 < 1.0):
             raise ConfigError(f"b2 = {self.b2} must be in (0, 1)")
         if not (math.isfinite(self.lr) and self.lr > 0):
@@ -210,8 +214,7 @@ def build_problem(config: TuneConfig, params=None, *, references=None) -> Proble
                     temperature=config.temperature, cvar_alpha=config.cvar_alpha,
                     fail_penalty=config.fail_penalty, survival_weight=config.survival_weight,
                     normalise=config.normalise, omega=config.omega, references=references,
-                    engine=dataclasses.replace(TUNE_ENGINE, kind=config.engine, dt=config.engine_dt,
-                                               dtype=config.engine_dtype))
+                    engine=config.engine_settings())
     # Start at pole placement (for a pose-dependent family at the parameterisation's reference
     # pose, made feasible at every start pose); eps as set.
     g0 = param.initial_gains(config.omega)
