@@ -44,13 +44,51 @@ from .sim import (
     vmapped_rollout,
 )
 from .analysis import LinearModels, linearize, margins as loop_margins
-from .io._animate import animate, load_series
-from .io._bode import bode_figure
-from .io._plotting import FIGURE_FORMATS
-from .studies._bode import BodeResult, bode
-from .studies._simulate import PLANTS, SimResult, make_gains, make_plant, make_trajectory, simulate
-from .studies._eval import GainTable, evaluate, parse_gain_table, read_table as read_gain_table
-from .studies._sweep import DEFAULT_CONFIG as SWEEP_DEFAULTS, load_config as load_sweep_config, run_sweep
-from .studies._reproduce import reproduce
-from .studies._tuned import tuned_gains_from_dir
-from .tuning import TuneConfig, run_tune
+# The studies, the figures and the tuner pull in pandas, matplotlib, optax and tqdm, half a
+# second of ``import biglide_jax`` (``python -X importtime``): their names are imported at
+# first use (PEP 562), so that a user who only simulates does not wait for them.
+_LAZY = {
+    "animate": (".io._animate", "animate"),
+    "load_series": (".io._animate", "load_series"),
+    "bode_figure": (".io._bode", "bode_figure"),
+    "FIGURE_FORMATS": (".io._plotting", "FIGURE_FORMATS"),
+    "BodeResult": (".studies._bode", "BodeResult"),
+    "bode": (".studies._bode", "bode"),
+    "PLANTS": (".studies._simulate", "PLANTS"),
+    "SimResult": (".studies._simulate", "SimResult"),
+    "make_gains": (".studies._simulate", "make_gains"),
+    "make_plant": (".studies._simulate", "make_plant"),
+    "make_trajectory": (".studies._simulate", "make_trajectory"),
+    "simulate": (".studies._simulate", "simulate"),
+    "GainTable": (".studies._eval", "GainTable"),
+    "evaluate": (".studies._eval", "evaluate"),
+    "parse_gain_table": (".studies._eval", "parse_gain_table"),
+    "read_gain_table": (".studies._eval", "read_table"),
+    "SWEEP_DEFAULTS": (".studies._sweep", "DEFAULT_CONFIG"),
+    "load_sweep_config": (".studies._sweep", "load_config"),
+    "run_sweep": (".studies._sweep", "run_sweep"),
+    "reproduce": (".studies._reproduce", "reproduce"),
+    "tuned_gains_from_dir": (".studies._tuned", "tuned_gains_from_dir"),
+    "TuneConfig": (".tuning", "TuneConfig"),
+    "run_tune": (".tuning", "run_tune"),
+}
+_SUBPACKAGES = ("analysis", "cli", "controllers", "io", "model", "plants", "sim", "studies",
+                "trajectories", "tuning")
+
+
+def __getattr__(name):
+    import importlib
+
+    if name in _LAZY:
+        module, attr = _LAZY[name]
+        value = getattr(importlib.import_module(module, __name__), attr)
+    elif name in _SUBPACKAGES:
+        value = importlib.import_module(f".{name}", __name__)
+    else:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_LAZY) | set(_SUBPACKAGES))

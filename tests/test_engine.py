@@ -227,10 +227,12 @@ def test_a_member_does_not_depend_on_the_size_of_its_calls(smc_bs_elastic, monke
     ctrl = bj.make_controller("smc-bs", PARAMS)
     args = (bj.stack([m[0] for m in members]), ctrl, bj.stack([m[1] for m in members]),
             bj.stack([m[2] for m in members]))
+    lanes_of_calls = lambda: {size for _, _, size, _ in engine_module._calls(len(members), 64)}
+    assert lanes_of_calls() == {8}
     small = run_members(*args, engine=Engine(lanes=64))
     monkeypatch.setattr(engine_module, "_CALL_SIZES", ())
     full = run_members(*args, engine=Engine(lanes=64))
-    assert engine_module._call_lanes(len(members), 64) == 64
+    assert lanes_of_calls() == {64}
     assert set(small["engine"].tolist()) != {0}  # refinements or fallbacks were exercised
     for k in ("iae", "isv", "failure", "t_end", "engine", "error"):
         np.testing.assert_array_equal(small[k], full[k], err_msg=k)
@@ -306,6 +308,37 @@ def test_a_contract_without_failed_criteria_judges_failed_members_by_their_time(
     assert step_doubling_check(stable, stable_c, loose)[0].tolist() == [False, False]
     with pytest.raises(bj.ConfigError):
         AccuracyContract(failed_criteria="no")
+
+
+@pytest.mark.parametrize("count", [1, 8, 10, 17, 72, 210, 256, 300, 490, 700, 3360, 8192, 8200])
+def test_the_calls_of_a_pass_hold_every_member_once_and_waste_little(count):
+    import biglide_jax.sim._engine as engine_module
+    calls = engine_module._calls(count, 256)
+    assert [c[0] for c in calls] == [0] + [c[1] for c in calls[:-1]] and calls[-1][1] == count
+    assert all(0 < b - a <= size <= 256 for a, b, size, _ in calls)
+    per_device = {}
+    for _, _, size, dev in calls:
+        per_device[dev] = per_device.get(dev, 0) + size
+    n_dev = len(jax.local_devices())
+    # the busiest device carries at most what one call of 256 per device would, rounded
+    assert max(per_device.values()) <= max(256, -(-count // (256 * n_dev)) * 256)
+    # the padding: under one call of 256 per device, and no call of 256 half empty
+    assert sum(per_device.values()) - count < 256 * n_dev
+    assert all(b - a > 128 or size < 256 for a, b, size, _ in calls)
+
+
+def test_a_member_far_from_the_contract_is_not_refined():
+    # module doc of sim/_engine.py, 2.: with L refinements left, a ratio above 2^(5 L)
+    # (Tsit5) goes to the adaptive path; one that failed at one step only is refined
+    import biglide_jax.sim._engine as engine_module
+    eng = Engine(refinements=2)
+    ratio = np.array([1.5, 1000.0, 1100.0, 30.0, 40.0, 5e4])
+    same = dict(failure=np.zeros(6, np.int32))
+    cut = dict(failure=np.array([0, 0, 0, 0, 0, 2], np.int32))
+    assert engine_module._hopeful(same, same, ratio, eng, 0).tolist() == [True, True, False, True, True, False]
+    assert engine_module._hopeful(same, same, ratio, eng, 1).tolist() == [True, False, False, True, False, False]
+    assert engine_module._hopeful(same, cut, ratio, eng, 1).tolist() == [True, False, False, True, False, True]
+    assert not engine_module._hopeful(same, same, ratio, Engine(method="rk4"), 0)[1]  # 2^(4 2) < 1000
 
 
 @pytest.mark.parametrize("bad", [dict(kind="fastest"), dict(dt=-1e-3), dict(dt=float("nan")),

@@ -17,8 +17,8 @@ from ._args import (
 def add_parser(sub, parents):
     sp = sub.add_parser(
         "sweep", parents=parents, help="Monte Carlo robustness sweep over perturbed plants",
-        description="Sample N perturbed plants (masses +-10%%, payload in [0, 0.816] kg, k_t +-20%%, "
-                    "friction and damping +-30%%; see --config) and run the controller on each across "
+        description="Sample N perturbed plants (masses +-10%, payload in [0, 0.816] kg, k_t +-20%, "
+                    "friction and damping +-30%; see --config) and run the controller on each across "
                     "T1-T4. Deterministic given --seed; Ctrl-C (or a crash) keeps the finished chunks "
                     "and rerunning the same command resumes, recomputing any chunk that does not match "
                     "its checksum. One sweep at a time per --out directory.",

@@ -39,7 +39,13 @@ same arrays as :func:`~biglide_jax.sim.run_stacked`, the adaptive diffrax path, 
    slowly than the method's order (an unstable loop amplifies every error up to the
    crossing), so it goes to the adaptive path at once. (Measured on a sweep's runs: at
    2 ms none of those had failure times within 1e-5 s, median difference 9.7e-3 s,
-   shrinking 4-8x per halving; BENCHMARKS.md, log rows 56 and 60.)
+   shrinking 4-8x per halving; BENCHMARKS.md, log rows 56 and 60.) Nor a member with the
+   same failure bits at both steps whose error ratio (below) exceeds :math:`2^{p L}`,
+   with :math:`L` the refinements left and :math:`p` the method's order: it would need
+   its error to shrink faster than the order gives at every halving left, and the
+   refined members of a sweep shrink by a median of about 3 per halving, not 32 (of 625
+   whose ratio exceeded 32 at 1 ms, 26 passed at 0.5 ms, a pass that costs about what
+   the adaptive path does per member; BENCHMARKS.md, log row 71).
 3. **Fallback.** A member still unverified, and every member of a batch that the fixed-step
    driver cannot run (sampled control, time series asked for) or that the check cannot
    verify, runs on the adaptive diffrax path (``solver``), the reference the tests compare
@@ -88,7 +94,7 @@ from .._errors import ConfigError
 from ._batch import LANES, METRIC_KEYS, run_stacked
 from ._fixedstep import integrate_uniform, start_states
 from ._jit import filter_jit
-from ._solver import SOLVERS, SolverConfig
+from ._solver import SOLVERS, SolverConfig, method_order
 
 __all__ = ["ADAPTIVE", "DTYPES", "ENGINES", "FAST", "AccuracyContract", "Engine", "as_engine",
            "engine_labels", "run_members"]
@@ -209,28 +215,44 @@ _start_jit = filter_jit(_start_members)
 _pass_jit = filter_jit(integrate_uniform)
 
 
-# Lanes of a call below the engine's ``lanes``, for passes of few members (a refinement,
-# the tuner's eight scenarios, a capacity round): a member's numbers do not depend on
-# the call's size (the driver is elementwise along the batch; bit for bit from 8 to 256
-# lanes, tests/test_engine.py), its cost does.
+# Lanes of a call below the engine's ``lanes``, for the members of a pass that do not fill
+# a call of ``lanes`` on every device (a refinement, the tuner's eight scenarios, a
+# capacity round, the rest of a large pass): a member's numbers do not depend on the
+# call's size (the driver is elementwise along the batch; bit for bit from 8 to 256
+# lanes, tests/test_engine.py), its cost does. Per member, on one device, 1,000 Tsit5
+# steps cost 0.42 ms in a call of 64 lanes, 0.41 in 128 and 0.46 in 256, 0.57 in 32 and
+# 2.2 in 8 (BENCHMARKS.md, log row 71): the padding of a call of 256 is what is wasted.
 _CALL_SIZES = (8, 64)
 
 
-def _call_lanes(count, lanes):
-    """Lanes per call for a pass of ``count`` members: the smallest of
-    :data:`_CALL_SIZES` that holds one device's share, else ``lanes``."""
-    per_device = -(-count // len(jax.local_devices()))
-    for size in _CALL_SIZES:
-        if size < lanes and per_device <= size:
-            return size
-    return lanes
-
-
-def _chunks(n, lanes):
-    """Calls of ``lanes`` members: ``(first, end, device)``, the devices taken in turn."""
+def _calls(count, lanes):
+    """The calls of a pass of ``count`` members, ``[(first, end, lanes of the call,
+    device)]``: calls of ``lanes`` while every device can be given one; the rest in the
+    smallest of :data:`_CALL_SIZES` (below ``lanes``) of which one call per device holds
+    it, else in calls of the largest of them or of ``lanes``, whichever puts fewer lanes
+    on the busiest device (``lanes`` where equal); each call on the device with the
+    fewest lanes so far."""
     devices = jax.local_devices()
-    return [(a, min(a + lanes, n), devices[k % len(devices)])
-            for k, a in enumerate(range(0, n, lanes))]
+    nd = len(devices)
+    full = (count // (lanes * nd)) * nd
+    rest = count - full * lanes
+    sizes = [lanes] * full
+    if rest:
+        def busiest(size):
+            return -(-(-(-rest // size)) // nd) * size
+
+        small = [s for s in _CALL_SIZES if s < lanes]
+        size = next((s for s in small if -(-rest // s) <= nd), None)
+        if size is None:
+            size = small[-1] if small and busiest(small[-1]) < busiest(lanes) else lanes
+        sizes += [size] * -(-rest // size)
+    load, calls, first = [0] * nd, [], 0
+    for size in sizes:
+        d = load.index(min(load))
+        load[d] += size
+        calls.append((first, min(first + size, count), size, devices[d]))
+        first += size
+    return calls
 
 
 def _padded(members, a, b, lanes):
@@ -240,13 +262,13 @@ def _padded(members, a, b, lanes):
 
 def _per_device(program, arrays, members, controller, lanes):
     """``program(controller, *arrays of the call)`` for the ``members`` (indices) of the
-    stacked NumPy pytrees ``arrays``, in calls of ``lanes`` members per device, the last
-    padded with copies of its first; the calls are dispatched before any result is read,
-    so the devices work together. Returns ``[(members in the call, outputs)]``."""
+    stacked NumPy pytrees ``arrays``, in the calls of :func:`_calls` (at most ``lanes``
+    members each), each padded with copies of its first member; the calls are dispatched
+    before any result is read, so the devices work together. Returns ``[(members in the
+    call, outputs)]``."""
     local_ctrl, outs = {}, []
-    lanes = _call_lanes(len(members), lanes)
-    for a, b, dev in _chunks(len(members), lanes):
-        idx = _padded(members, a, b, lanes)
+    for a, b, size, dev in _calls(len(members), lanes):
+        idx = _padded(members, a, b, size)
         ctrl = local_ctrl.setdefault(dev, jax.device_put(controller, dev))
         outs.append((b - a, program(ctrl, *(jax.device_put(_take(x, idx), dev) for x in arrays))))
     return outs
@@ -314,6 +336,17 @@ def _refinable(fine, coarse):
     return ~((fine["failure"] != 0) & (coarse["failure"] != 0))
 
 
+def _hopeful(fine, coarse, ratio, engine, level):
+    """Per member: whether the refinements left after ``level`` may still verify it, its
+    error ``ratio`` shrinking by at most the method's :math:`2^p` per halving (module
+    doc, 2.). A member that failed at one step only is given its refinements: its ratio
+    compares a run cut short with one that was not, which says nothing of how the
+    criteria converge (a step past the stability limit at :math:`2h` only)."""
+    left = engine.refinements - level
+    return ((ratio <= 2.0 ** (method_order(engine.method) * left))
+            | (np.asarray(fine["failure"]) != np.asarray(coarse["failure"])))
+
+
 def run_members(plants, controller, gains, trajectories, *, engine="fast",
                 start: str = "equilibrium", sample_rate=None,
                 solver: SolverConfig = SolverConfig(), n_save: int = 0, lanes: int = LANES,
@@ -371,7 +404,7 @@ def run_members(plants, controller, gains, trajectories, *, engine="fast",
 
     # Members not yet verified, and their last result (the coarse side of the next check);
     # those that failed at both steps go to the adaptive path (module doc, 2.).
-    refine = ~ok & _refinable(fine, coarse)
+    refine = ~ok & _refinable(fine, coarse) & _hopeful(fine, coarse, err, eng, 0)
     adaptive = [np.flatnonzero(~ok & ~refine)]
     pending = np.flatnonzero(refine)
     last = {k: v[pending] for k, v in fine.items()}
@@ -384,7 +417,7 @@ def run_members(plants, controller, gains, trajectories, *, engine="fast",
             out[k][pending[ok]] = finer[k][ok]
         out["engine"][pending[ok]] = level
         out["error"][pending] = err
-        refine = ~ok & _refinable(finer, last)
+        refine = ~ok & _refinable(finer, last) & _hopeful(finer, last, err, eng, level)
         adaptive.append(pending[~ok & ~refine])
         last = {k: v[refine] for k, v in finer.items()}
         pending = pending[refine]

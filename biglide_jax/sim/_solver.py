@@ -95,6 +95,13 @@ class SolverConfig(eqx.Module):
         return explicit_tableau(self.solver)
 
 
+def method_order(method: str) -> int:
+    """The order of accuracy of the Runge-Kutta ``method`` (a name of :data:`SOLVERS`)."""
+    if method not in SOLVERS:
+        raise ConfigError(f"unknown solver {method!r}; allowed: {', '.join(SOLVERS)}")
+    return int(SOLVERS[method]().order(None))
+
+
 def explicit_tableau(method: str):
     """The Butcher tableau of the explicit Runge-Kutta ``method`` (a name of
     :data:`SOLVERS`) as Python floats ``(a, b, c, needed stages)``.
