@@ -1,5 +1,6 @@
 """biglide-jax: a differentiable JAX simulator and gain tuner for the Biglide robot."""
 
+import importlib
 import os
 
 import jax
@@ -77,8 +78,6 @@ _SUBPACKAGES = ("analysis", "cli", "controllers", "io", "model", "plants", "sim"
 
 
 def __getattr__(name):
-    import importlib
-
     if name in _LAZY:
         module, attr = _LAZY[name]
         value = getattr(importlib.import_module(module, __name__), attr)
