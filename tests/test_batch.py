@@ -95,6 +95,23 @@ def test_eval_refuses_bad_rows_by_row_and_line(tmp_path):
     assert table.valid.tolist() == [True, False, True] and 1 in table.problems
 
 
+def test_a_parquet_gain_table_is_read_cell_by_cell_as_pandas_gives_it(tmp_path):
+    # float columns (their cells NumPy floats), a bad value in the second row, and the
+    # first bad cell of a row is the one reported, in column order
+    frame = _gain_frame().astype(float)
+    frame.loc[1, "k"] = -1.0
+    frame.loc[1, "gamma_x"] = float("inf")
+    frame.loc[2, "eps"] = 0.0
+    path = tmp_path / "g.parquet"
+    frame.to_parquet(path)
+    table = parse_gain_table(read_table(path), "smc-bs", skip_invalid=True)
+    assert table.valid.tolist() == [True, False, False]
+    assert "row 2 (line 3), column k: value" in table.problems[1] and ">= 0" in table.problems[1]
+    assert "column eps" in table.problems[2] and "> 0" in table.problems[2]
+    np.testing.assert_array_equal(table.values["beta"][:, 0], frame["beta"].to_numpy())
+    np.testing.assert_array_equal(table.values["k"][0], [frame["k"].iloc[0]] * 2)
+
+
 @pytest.mark.parametrize("drop,extra,pattern", [
     ("eps", None, "missing column eps"),
     (None, "zeta", "unknown column"),
