@@ -75,9 +75,9 @@ and its step-doubling estimate (``error``: the largest
 :math:`m|C_h - C_{2h}| / (r|C_h| + a_C)`, at most 1 when accepted; NaN when adaptive).
 
 **Determinism.** The fixed-step driver is elementwise along the batch and runs calls of
-``lanes`` members per device (the last padded; a pass of few members in calls of 8 or
-64, which give the same numbers bit for bit), the adaptive path in calls of its own
-``lanes``
+``lanes`` members per device while every device can be given one, the rest of a pass in
+calls of 8 or 64 (each padded; every size gives the same numbers bit for bit:
+:func:`_calls`), the adaptive path in calls of its own ``lanes``
 (:func:`~biglide_jax.sim.run_stacked`); which members fall back depends on each member's
 own numbers only. So a member's result is the same bit for bit whatever batch it is in,
 the chunking and the number of devices (``tests/test_engine.py``).
