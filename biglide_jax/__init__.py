@@ -45,9 +45,10 @@ from .sim import (
     vmapped_rollout,
 )
 from .analysis import LinearModels, linearize, margins as loop_margins
-# The studies, the figures and the tuner pull in pandas, matplotlib, optax and tqdm, half a
-# second of ``import biglide_jax`` (``python -X importtime``): their names are imported at
-# first use (PEP 562), so that a user who only simulates does not wait for them.
+# The studies, the figures and the tuner pull in pandas, matplotlib, optax and tqdm, 0.8 s
+# of ``import biglide_jax``'s 2.3 s (``python -X importtime``; BENCHMARKS.md, log row 71):
+# their names are imported at first use (PEP 562), so that a user who only simulates
+# does not wait for them.
 _LAZY = {
     "animate": (".io._animate", "animate"),
     "load_series": (".io._animate", "load_series"),

@@ -220,8 +220,8 @@ _pass_jit = filter_jit(integrate_uniform)
 # capacity round, the rest of a large pass): a member's numbers do not depend on the
 # call's size (the driver is elementwise along the batch; bit for bit from 8 to 256
 # lanes, tests/test_engine.py), its cost does. Per member, on one device, 1,000 Tsit5
-# steps cost 0.42 ms in a call of 64 lanes, 0.41 in 128 and 0.46 in 256, 0.57 in 32 and
-# 2.2 in 8 (BENCHMARKS.md, log row 71): the padding of a call of 256 is what is wasted.
+# steps cost 0.48 ms in a call of 64 lanes, 0.44 in 128 and 0.47 in 256, 0.68 in 32 and
+# 2.5 in 8 (BENCHMARKS.md, log row 71): the padding of a call of 256 is what is wasted.
 _CALL_SIZES = (8, 64)
 
 
@@ -238,14 +238,14 @@ def _calls(count, lanes):
     rest = count - full * lanes
     sizes = [lanes] * full
     if rest:
-        def busiest(size):
-            return -(-(-(-rest // size)) // nd) * size
+        def busiest(size):  # lanes on the busiest device with the rest in calls of ``size``
+            return _ceil(_ceil(rest, size), nd) * size
 
         small = [s for s in _CALL_SIZES if s < lanes]
-        size = next((s for s in small if -(-rest // s) <= nd), None)
+        size = next((s for s in small if _ceil(rest, s) <= nd), None)
         if size is None:
             size = small[-1] if small and busiest(small[-1]) < busiest(lanes) else lanes
-        sizes += [size] * -(-rest // size)
+        sizes += [size] * _ceil(rest, size)
     load, calls, first = [0] * nd, [], 0
     for size in sizes:
         d = load.index(min(load))
@@ -253,6 +253,10 @@ def _calls(count, lanes):
         calls.append((first, min(first + size, count), size, devices[d]))
         first += size
     return calls
+
+
+def _ceil(a, b):
+    return -(-a // b)
 
 
 def _padded(members, a, b, lanes):
