@@ -38,7 +38,7 @@ import numpy as np
 
 from .._errors import ConfigError
 from ..plants import Measurement
-from ..sim._closedloop import equilibrium_state
+from ..sim._closedloop import solved_equilibrium
 from ..trajectories import RefSample
 
 FORCES = ("Gamma_1", "Gamma_2")
@@ -150,7 +150,7 @@ def linearize(plant, P0, controller=None, gains=None, *, output: str = "pose") -
     if gains is None:
         raise ConfigError("linearize: a controller needs its gains")
     rctrl = controller.for_root_solve()
-    x, c, flag = equilibrium_state(plant, controller, gains, P0)
+    x, c, flag = solved_equilibrium(plant, controller, gains, P0)
     m = _measurement_vector(rplant, x)
     K = controller_ss(rctrl, gains, m, P0, c)
     zero = jnp.zeros(2)

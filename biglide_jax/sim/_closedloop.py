@@ -44,6 +44,7 @@ from ..controllers import AbstractController
 from ..plants import AbstractPlant
 from ..trajectories import AbstractTrajectory, Hold, RefSample
 from ._crossing import bisect_crossing, hermite, rk4_tableau, step_back
+from ._jit import filter_jit
 from ._solver import SOLVERS, SolverConfig
 
 __all__ = [
@@ -429,7 +430,30 @@ def linearised_eigenvalues(plant, controller, gains, P0):
     A positive real part means the loop is unstable there however small the motion: this
     is how the report explains a divergence (for example the joint resonance).
     Returns ``(eigenvalues, equilibrium failure flag)``.
+
+    Compiled, one program per plant and controller structure, the plant's parameters,
+    the gains and ``P0`` traced: the studies ask for it at every damping ratio, pose and
+    controller, and run eagerly each call took about 2 s, most of a warm ``biglide
+    reproduce`` (BENCHMARKS.md, log row 71).
     """
+    return _linearised_jit(*_traced_arguments(plant, controller, gains, P0))
+
+
+def solved_equilibrium(plant, controller, gains, P0):
+    """:func:`equilibrium_state` compiled, for a caller outside a trace (one program per
+    plant and controller structure, the plant's parameters, the gains and ``P0`` traced;
+    see :func:`linearised_eigenvalues`)."""
+    return _equilibrium_jit(*_traced_arguments(plant, controller, gains, P0))
+
+
+def _traced_arguments(plant, controller, gains, P0):
+    """The arguments with the plant's and the gains' numbers as arrays, which
+    ``filter_jit`` traces (a Python float would be static: a compilation per value)."""
+    plant, gains = (jax.tree.map(jnp.asarray, t) for t in (plant, gains))
+    return plant, controller, gains, jnp.asarray(P0, dtype=float)
+
+
+def _linearised_eigenvalues(plant, controller, gains, P0):
     x, c, flag = equilibrium_state(plant, controller, gains, P0)
     loop = ClosedLoop(plant.for_root_solve(), controller.for_root_solve(), gains, Hold(P0))
     n = x.shape[0]
@@ -440,3 +464,9 @@ def linearised_eigenvalues(plant, controller, gains, P0):
 
     A = jax.jacfwd(field)(jnp.concatenate([x, c]))
     return jnp.linalg.eigvals(A), flag
+
+
+# XLA's default options: these are called inside other programs too (jax.jit takes
+# compiler options at the top level only), and are too small for the option to matter.
+_linearised_jit = filter_jit(_linearised_eigenvalues, compiler_options=None)
+_equilibrium_jit = filter_jit(equilibrium_state, compiler_options=None)
