@@ -96,12 +96,12 @@ def parse_gain_table(frame, controller: str, *, skip_invalid: bool = False, sour
     # Each column's cells read once (a DataFrame lookup per cell took 0.8 s per 1,000 rows
     # under the profiler, most of a warm `biglide eval` of 8,192 rows; BENCHMARKS.md, log
     # row 71); the cells are those ``frame[col].iloc[i]`` gives.
-    cells = {col: frame[col].to_numpy() for col in dict.fromkeys(
-        k if k in cols else f"{k}_{a}" for k in keys for a in AXES)}
+    columns = {(k, j): k if k in cols else f"{k}_{a}" for k in keys for j, a in enumerate(AXES)}
+    cells = {col: frame[col].to_numpy() for col in set(columns.values())}
     for i in range(n):
         for k in keys:
-            for j, a in enumerate(AXES):
-                col = k if k in cols else f"{k}_{a}"
+            for j in range(len(AXES)):
+                col = columns[k, j]
                 raw = cells[col][i]
                 msg = _bad_value(raw, k)
                 if msg is None:
