@@ -327,6 +327,27 @@ def test_the_calls_of_a_pass_hold_every_member_once_and_waste_little(count):
     assert all(b - a > 128 or size < 256 for a, b, size, _ in calls)
 
 
+def test_a_small_pass_is_not_split_into_calls_that_cost_more():
+    # A call of 8 lanes costs about what one of 40 does (sim/_engine.py, _CALL_FLOOR): the
+    # tuner's CMA-ES generation (9 candidates x 8 scenarios, calls of 64) goes in calls of
+    # 64, not in nine of 8; a pass that fits one call of 8 per device still goes in 8s.
+    import biglide_jax.sim._engine as engine_module
+    n_dev = len(jax.local_devices())
+
+    def busiest(count, lanes):
+        costs = {}
+        for _, _, size, dev in engine_module._calls(count, lanes):
+            costs[dev] = costs.get(dev, 0) + engine_module._call_cost(size)
+        return max(costs.values()), min(costs.values()) if len(costs) == n_dev else 0
+
+    assert busiest(72, 64)[0] <= -(-2 // n_dev) * 64  # no worse than two calls of 64
+    assert {size for _, _, size, _ in engine_module._calls(8 * n_dev, 64)} == {8}
+    assert busiest(24 * n_dev, 64)[0] <= 64  # one call of 64 per device, not three of 8
+    # no device's calls cost more than one call more than another's
+    high, low = busiest(500, 256)
+    assert high - low <= 256
+
+
 def test_a_member_far_from_the_contract_is_not_refined():
     # module doc of sim/_engine.py, 2.: with L refinements left, a ratio above 2^(5 L)
     # (Tsit5) goes to the adaptive path; one that failed at one step only is refined

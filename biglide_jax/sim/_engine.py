@@ -223,33 +223,40 @@ _pass_jit = filter_jit(integrate_uniform)
 # steps cost 0.48 ms in a call of 64 lanes, 0.44 in 128 and 0.47 in 256, 0.68 in 32 and
 # 2.5 in 8 (BENCHMARKS.md, log row 71): the padding of a call of 256 is what is wasted.
 _CALL_SIZES = (8, 64)
+# What a call costs, in lanes of a large call: a call of fewer than about 40 lanes costs
+# what one of 40 does, the time of its steps' fixed work (the figures above: 20 ms at 8
+# lanes, 22 at 32, 31 at 64, 120 at 256 per 1,000 steps). Counted in lanes alone, the
+# tuner's CMA-ES generation (72 runs, calls of 64) went in nine calls of 8, five on one
+# device: 0.51-0.58 s a generation against 0.28-0.31 s in two calls of 64 (row 72).
+_CALL_FLOOR = 40
+
+
+def _call_cost(size):
+    return max(size, _CALL_FLOOR)
 
 
 def _calls(count, lanes):
     """The calls of a pass of ``count`` members, ``[(first, end, lanes of the call,
-    device)]``: calls of ``lanes`` while every device can be given one; the rest in the
-    smallest of :data:`_CALL_SIZES` (below ``lanes``) of which one call per device holds
-    it, else in calls of the largest of them or of ``lanes``, whichever puts fewer lanes
-    on the busiest device (``lanes`` where equal); each call on the device with the
-    fewest lanes so far."""
+    device)]``: calls of ``lanes`` while every device can be given one; the rest in calls
+    of one size, ``lanes`` or one of :data:`_CALL_SIZES` below it, whichever costs the
+    busiest device least (:func:`_call_cost`; the largest where equal, which makes
+    fewer calls); each call on the device with the least cost so far."""
     devices = jax.local_devices()
     nd = len(devices)
     full = (count // (lanes * nd)) * nd
     rest = count - full * lanes
     sizes = [lanes] * full
     if rest:
-        def busiest(size):  # lanes on the busiest device with the rest in calls of ``size``
-            return _ceil(_ceil(rest, size), nd) * size
+        def busiest(size):  # the busiest device's cost with the rest in calls of ``size``
+            return _ceil(_ceil(rest, size), nd) * _call_cost(size)
 
-        small = [s for s in _CALL_SIZES if s < lanes]
-        size = next((s for s in small if _ceil(rest, s) <= nd), None)
-        if size is None:
-            size = small[-1] if small and busiest(small[-1]) < busiest(lanes) else lanes
+        options = sorted({s for s in _CALL_SIZES if s < lanes} | {lanes}, reverse=True)
+        size = min(options, key=busiest)
         sizes += [size] * _ceil(rest, size)
     load, calls, first = [0] * nd, [], 0
     for size in sizes:
         d = load.index(min(load))
-        load[d] += size
+        load[d] += _call_cost(size)
         calls.append((first, min(first + size, count), size, devices[d]))
         first += size
     return calls
