@@ -40,9 +40,9 @@ from .controllers import (
 )
 from .sim import (
     ADAPTIVE, ADJOINTS, ENGINES, FAILURE_REASONS, FAILURE_TEXT, AccuracyContract, BatchRunner,
-    ClosedLoop, Engine, Rollout, SolverConfig, run_members, batched_rollout, cpu_xla_flags, criteria_rows, equilibrium_state, failure_reason,
-    initial_state, linearised_eigenvalues, rollout, run_batch, run_stacked, stack,
-    vmapped_rollout,
+    ClosedLoop, Engine, Rollout, SolverConfig, batch_devices, batched_rollout, cpu_xla_flags,
+    criteria_rows, equilibrium_state, failure_reason, initial_state, linearised_eigenvalues,
+    on_devices, rollout, run_batch, run_members, run_stacked, stack, vmapped_rollout,
 )
 from .analysis import LinearModels, linearize, margins as loop_margins
 # The studies, the figures and the tuner pull in pandas, matplotlib, optax and tqdm, 0.8 s

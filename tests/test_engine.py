@@ -218,6 +218,26 @@ def test_a_member_does_not_depend_on_its_batch(smc_bs_elastic):
             np.testing.assert_array_equal(other[k][j], out[k][i], err_msg=f"member {i}, {k}")
 
 
+def test_a_block_of_on_devices_runs_on_its_devices_with_the_same_numbers(smc_bs_elastic):
+    # sim/_batch.py, on_devices: biglide tune's comparison runs on the devices its
+    # gradient steps leave idle; a member's numbers do not depend on the devices
+    members, out, _ = smc_bs_elastic
+    ctrl = bj.make_controller("smc-bs", PARAMS)
+    args = (bj.stack([m[0] for m in members]), ctrl, bj.stack([m[1] for m in members]),
+            bj.stack([m[2] for m in members]))
+    last = jax.local_devices()[-1]
+    with bj.on_devices([last]):
+        assert bj.batch_devices() == [last]
+        assert jax.numpy.zeros(1).devices() == {last}
+        on_last = run_members(*args, engine=Engine())
+    assert bj.batch_devices() == list(jax.local_devices())
+    for k in ("iae", "isv", "failure", "t_end", "engine", "error"):
+        np.testing.assert_array_equal(on_last[k], out[k], err_msg=k)
+    with pytest.raises(bj.ConfigError, match="at least one device"):
+        with bj.on_devices([]):
+            pass
+
+
 def test_a_member_does_not_depend_on_the_size_of_its_calls(smc_bs_elastic, monkeypatch):
     # A pass of few members runs in calls of 8 lanes (sim/_engine.py, _CALL_SIZES): the
     # numbers must be those of calls of the engine's full 64 lanes, bit for bit, the

@@ -308,6 +308,30 @@ def test_a_time_limited_random_search_draws_the_same_candidates(problem):
     assert all(t["seconds"] >= 0 for t in timed["trace"])
 
 
+def test_the_comparison_run_in_a_thread_is_the_one_run_alone(problem):
+    # biglide tune runs CMA-ES and random search in a thread of their own, on the devices
+    # its gradient steps leave idle (tuning/_evaluate.py, BackgroundComparison): their
+    # numbers are those of a run alone, and every rollout is counted once
+    from biglide_jax.tuning._evaluate import BackgroundComparison, run_blackbox
+    obj = problem.objective
+    budget = 12 * obj.n  # CMA-ES: a generation of 9 and one of 3; random search: one block
+    alone = run_blackbox(problem, budget)
+    before = obj.rollouts
+    background = BackgroundComparison(problem, budget, jax.devices()[-1:])
+    got = background.result()
+    assert obj.rollouts - before == got["rollouts"] == 2 * budget
+    for method in ("cma-es", "random"):
+        assert [t["objective"] for t in got[method]["trace"]] == \
+            [t["objective"] for t in alone[method]["trace"]]
+        assert got[method]["best"] == alone[method]["best"]
+    # cancelled, it stops after its current batch, far short of its budget
+    from biglide_jax.tuning._baselines import RANDOM_BLOCK
+    background = BackgroundComparison(problem, 10 ** 6, jax.devices()[-1:])
+    background.cancel()
+    first_batches = (got["cma-es"]["popsize"] + RANDOM_BLOCK) * obj.n
+    assert obj.rollouts - before - got["rollouts"] <= first_batches
+
+
 def test_the_tuners_contract_holds_a_failed_scenario_to_its_cost():
     from biglide_jax.tuning._objective import tuner_engine
     eng = tuner_engine("fast", 2.0, 0.01)

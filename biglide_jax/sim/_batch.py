@@ -13,6 +13,8 @@ one program per shard, results are the same on any number of devices, bit for bi
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 from typing import Sequence
 
 import jax
@@ -87,9 +89,39 @@ def vmap_members(fn, n: int, in_axes, *args):
     return jax.tree.map(lambda x: x[None], fn(*member))
 
 
+_DEVICES = contextvars.ContextVar("biglide_batch_devices", default=None)
+
+
+def batch_devices() -> list:
+    """The devices batches are split over: every local device, or those of the innermost
+    :func:`on_devices` block of this thread."""
+    chosen = _DEVICES.get()
+    return list(jax.local_devices()) if chosen is None else list(chosen)
+
+
+@contextlib.contextmanager
+def on_devices(devices):
+    """Split the batches run in this block, in this thread, over ``devices`` only (the
+    fast engine's passes and the adaptive path's calls), and make the first of them
+    JAX's default device: so that two jobs of one process can each keep their own cores
+    busy (``biglide tune`` runs its black-box comparison on the devices its gradient
+    steps leave idle). A member's numbers do not depend on the devices it runs on."""
+    devices = tuple(devices)
+    if not devices:
+        raise ConfigError("on_devices needs at least one device")
+    token = _DEVICES.set(devices)
+    try:
+        # and the block's small computations (gains, costs) on the first of them: on a
+        # device that another thread keeps busy they would wait behind its calls
+        with jax.default_device(devices[0]):
+            yield devices
+    finally:
+        _DEVICES.reset(token)
+
+
 def batch_mesh() -> Mesh:
-    """The 1-D mesh over all devices along which batches are split."""
-    return Mesh(np.array(jax.devices()), ("batch",))
+    """The 1-D mesh over the devices along which batches are split (:func:`batch_devices`)."""
+    return Mesh(np.array(batch_devices()), ("batch",))
 
 
 def _chunk_of(tree, lo, hi, size):

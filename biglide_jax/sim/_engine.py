@@ -91,7 +91,7 @@ import jax
 import numpy as np
 
 from .._errors import ConfigError
-from ._batch import LANES, METRIC_KEYS, run_stacked
+from ._batch import LANES, METRIC_KEYS, batch_devices, run_stacked
 from ._fixedstep import integrate_uniform, start_states
 from ._jit import filter_jit
 from ._solver import SOLVERS, SolverConfig, method_order
@@ -241,7 +241,7 @@ def _calls(count, lanes):
     of one size, ``lanes`` or one of :data:`_CALL_SIZES` below it, whichever costs the
     busiest device least (:func:`_call_cost`; the largest where equal, which makes
     fewer calls); each call on the device with the least cost so far."""
-    devices = jax.local_devices()
+    devices = batch_devices()
     nd = len(devices)
     full = (count // (lanes * nd)) * nd
     rest = count - full * lanes

@@ -38,6 +38,7 @@ import inspect
 import os
 import pathlib
 import pickle
+import threading
 import types
 from importlib import metadata
 
@@ -263,7 +264,7 @@ class Store:
         try:
             blob = pickle.dumps((exported.serialize(), skeleton))
             path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(f".{os.getpid()}.tmp")
+            tmp = path.with_suffix(f".{os.getpid()}.{threading.get_ident()}.tmp")  # per thread too
             tmp.write_bytes(blob)
             os.replace(tmp, path)
             stats["stored"] += 1

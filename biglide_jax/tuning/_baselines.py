@@ -47,10 +47,10 @@ def _trace_append(trace, rollouts, value, best, seconds):
 
 
 def cma_es(problem, budget: int, *, sigma0: float = CMA_SIGMA0, seed: int = 0, popsize: int | None = None,
-           progress=None, seconds: float | None = None) -> dict:
+           progress=None, seconds: float | None = None, stop=None) -> dict:
     """CMA-ES on the raw parameters, ``budget`` rollouts (``budget // n`` evaluations), or
-    fewer if ``seconds`` of wall time run out first (checked after each generation; the
-    first always runs)."""
+    fewer if ``seconds`` of wall time run out first or ``stop()`` turns true (both checked
+    after each generation; the first always runs)."""
     if not have_cma():
         raise ImportError("CMA-ES needs the cma package (pip install cma)")
     import cma
@@ -65,7 +65,8 @@ def cma_es(problem, budget: int, *, sigma0: float = CMA_SIGMA0, seed: int = 0, p
     es = cma.CMAEvolutionStrategy(x0, sigma0, opts)
     trace, best, best_x, used = [], np.inf, x0, 0
     t0 = time.perf_counter()
-    while used < evals and (seconds is None or used == 0 or time.perf_counter() - t0 < seconds):
+    while used < evals and (used == 0 or ((seconds is None or time.perf_counter() - t0 < seconds)
+                                          and not (stop is not None and stop()))):
         xs = es.ask()
         xs = xs[: evals - used]
         # a generation is one batch of len(xs) n rollouts
@@ -87,10 +88,10 @@ def cma_es(problem, budget: int, *, sigma0: float = CMA_SIGMA0, seed: int = 0, p
 
 
 def random_search(problem, budget: int, *, seed: int = 0, box: float = RANDOM_BOX, progress=None,
-                  seconds: float | None = None) -> dict:
+                  seconds: float | None = None, stop=None) -> dict:
     """Uniform samples of the raw box (the first one the pole-placement start): ``budget``
-    rollouts, or fewer if ``seconds`` of wall time run out first (checked per block; the
-    first always runs)."""
+    rollouts, or fewer if ``seconds`` of wall time run out first or ``stop()`` turns true
+    (both checked per block; the first always runs)."""
     obj, eps = problem.objective, problem.final_eps
     n = obj.n
     evals = max(budget // n, 1)
@@ -99,7 +100,8 @@ def random_search(problem, budget: int, *, seed: int = 0, box: float = RANDOM_BO
     trace, best, best_x = [], np.inf, np.asarray(problem.raw0)
     t0 = time.perf_counter()
     for a in range(0, evals, RANDOM_BLOCK):
-        if seconds is not None and a > 0 and time.perf_counter() - t0 >= seconds:
+        if a > 0 and ((seconds is not None and time.perf_counter() - t0 >= seconds)
+                      or (stop is not None and stop())):
             break
         # drawn block by block (the same sequence as one by one): a time-limited search
         # may be given a budget it never reaches

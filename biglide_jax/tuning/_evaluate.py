@@ -7,10 +7,13 @@ from __future__ import annotations
 
 import csv
 import pathlib
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
+from ..sim._batch import on_devices
 from ..sim._closedloop import SolverConfig
 from ..studies._capacity import payload_capacities
 from ..studies._eval import evaluate, parse_gain_table, read_table
@@ -105,8 +108,61 @@ def evaluate_result(problem: Problem, gains, out_dir, *, counter, log=None) -> d
 
 
 
-def compare_blackbox(problem: Problem, history, budget: int, *, seed: int = 0, log=None) -> dict:
-    """CMA-ES and random search on the same objective, constraint and rollout budget."""
+def run_blackbox(problem: Problem, budget: int, *, seed: int = 0, stop=None) -> dict:
+    """CMA-ES (where the ``cma`` package is installed, else None) and random search on the
+    tuner's objective and constraint at ``budget`` rollouts each; ``stop()`` cuts both
+    short (checked per batch)."""
+    t0 = time.perf_counter()
+    out = {}
+    if bb.have_cma():
+        r = bb.cma_es(problem, budget, seed=seed, stop=stop)
+        out["cma-es"] = dict(best=float(r["best"]), trace=r["trace"], seconds=r["seconds"],
+                             sigma0=r["sigma0"], popsize=r["popsize"])
+    else:
+        out["cma-es"] = None
+    r = bb.random_search(problem, budget, seed=seed, stop=stop)
+    out["random"] = dict(best=float(r["best"]), trace=r["trace"], seconds=r["seconds"], box=r["box"])
+    out["seconds"] = time.perf_counter() - t0
+    out["rollouts"] = sum(out[m]["trace"][-1]["rollouts"] for m in ("cma-es", "random")
+                          if out[m] is not None and out[m]["trace"])
+    return out
+
+
+class BackgroundComparison:
+    """:func:`run_blackbox` in a thread of its own, its batches on ``devices``
+    (:func:`~biglide_jax.sim.on_devices`), while the caller runs the gradient steps on
+    the others: a step's adaptive gradient is one single-threaded program, so on a
+    2-core machine it leaves one core idle, which the comparison (15 s of a default
+    ``biglide tune`` run after the steps) can use. Its numbers are those it gives when
+    run alone (a member's numbers do not depend on its devices)."""
+
+    def __init__(self, problem: Problem, budget: int, devices, *, seed: int = 0):
+        self._stop = threading.Event()
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="biglide-compare")
+        self._future = self._pool.submit(self._run, problem, budget, tuple(devices), seed)
+
+    def _run(self, problem, budget, devices, seed):
+        with on_devices(devices):
+            return run_blackbox(problem, budget, seed=seed, stop=self._stop.is_set)
+
+    def result(self) -> dict:
+        """Wait for the comparison; its result (or its exception)."""
+        try:
+            return self._future.result()
+        finally:
+            self._pool.shutdown()
+
+    def cancel(self):
+        """Stop it after its current batch and wait for that."""
+        self._stop.set()
+        self._pool.shutdown(wait=True)
+
+
+def compare_blackbox(problem: Problem, history, budget: int, *, seed: int = 0, log=None,
+                     blackbox: dict | None = None) -> dict:
+    """CMA-ES and random search on the same objective, constraint and rollout budget,
+    beside the gradient tuner's ``history``; ``blackbox``: their :func:`run_blackbox`
+    result where it was run already (:class:`BackgroundComparison`), else they run here."""
     n = problem.objective.n
     out = dict(budget=int(budget), seed=seed)
     best, trace = np.inf, []
@@ -114,20 +170,11 @@ def compare_blackbox(problem: Problem, history, budget: int, *, seed: int = 0, l
         best = min(best, row["objective"])
         trace.append(dict(rollouts=(k + 1) * n, objective=row["objective"], best=best))
     out["gradient"] = dict(best=float(best), trace=trace)
-    t0 = time.perf_counter()
-    if bb.have_cma():
+    if blackbox is None:
         if log:
-            log(f"CMA-ES at the same budget ({budget} rollouts)")
-        r = bb.cma_es(problem, budget, seed=seed)
-        out["cma-es"] = dict(best=float(r["best"]), trace=r["trace"], seconds=r["seconds"],
-                             sigma0=r["sigma0"], popsize=r["popsize"])
-    else:
-        out["cma-es"] = None
-    if log:
-        log(f"random search at the same budget ({budget} rollouts)")
-    r = bb.random_search(problem, budget, seed=seed)
-    out["random"] = dict(best=float(r["best"]), trace=r["trace"], seconds=r["seconds"], box=r["box"])
-    out["seconds"] = time.perf_counter() - t0
+            log(f"CMA-ES and random search at the same budget ({budget} rollouts)")
+        blackbox = run_blackbox(problem, budget, seed=seed)
+    out.update(blackbox)
     others = [out[m]["best"] for m in ("cma-es", "random") if out[m] is not None]
     out["gradient_lowest"] = bool(all(out["gradient"]["best"] < v for v in others))
     return out

@@ -54,6 +54,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import threading
 from typing import Sequence
 
 import jax
@@ -208,11 +209,18 @@ class Objective:
         self._plants_st = stack(self.plants)
         self._trajs_st = stack(self.trajs)
         self.rollouts = 0  # every rollout this objective simulated (gradients included)
+        self._counting = threading.Lock()  # biglide tune runs its comparison in a thread
         self.nonfinite_grad_entries = 0  # gradient entries zeroed for being NaN / inf
         self.fallbacks = 0  # scenario gradients the fast engine could not verify (run adaptive)
         self.references = references if references is not None else self._references()
         self._set_scales()
         self._build()
+
+    def count_rollouts(self, k: int):
+        """Add ``k`` to :attr:`rollouts` (under a lock: the comparison of ``biglide tune``
+        evaluates candidates in a thread of its own while the gradient steps run)."""
+        with self._counting:
+            self.rollouts += int(k)
 
     # ------------------------------------------------------------------ references
     def _references(self) -> list[dict]:
@@ -229,7 +237,7 @@ class Objective:
             rigid = [make_plant(self.params, "rigid", self.scenarios[i].dm) for i in missing]
             out = run_batch(rigid, self.ctrl, [self.baseline_gains[i] for i in missing],
                             [self.trajs[i] for i in missing], chunk=len(missing), solver=self.solver)
-            self.rollouts += len(missing)
+            self.count_rollouts(len(missing))
             for i, r in zip(missing, criteria_rows(out)):
                 if r["stable"]:
                     refs[i] = dict(iae=r["iae_x"] + r["iae_y"], isv=r["isv_1"] + r["isv_2"],
@@ -296,7 +304,7 @@ class Objective:
         take = lambda tree: jax.tree.map(lambda x: np.asarray(x)[scenario], tree)
         out = run_members(take(self._plants_st), self.ctrl, gains, take(self._trajs_st),
                           engine=self.engine, solver=self.solver, lanes=LANES)
-        self.rollouts += len(scenario)
+        self.count_rollouts(len(scenario))
         return out
 
     def _report(self, metrics, scenario):
@@ -405,7 +413,7 @@ class Objective:
                 jac[redo] = jac_a[redo]
                 for k, v in met_a.items():
                     metrics[k][redo] = v[redo]
-        self.rollouts += n + (redo.size if fast else 0)
+        self.count_rollouts(n + (redo.size if fast else 0))
         J, aux = self._report(metrics, np.arange(n))
         bad = ~np.isfinite(jac)
         self.nonfinite_grad_entries += int(bad.sum())
@@ -427,7 +435,7 @@ class Objective:
             for s in self.scenarios]
         out = run_batch(plants, ctrl, list(gl), self.trajs, chunk=self.n,
                         solver=solver or dataclasses.replace(self.solver, differentiation="reverse"))
-        self.rollouts += self.n
+        self.count_rollouts(self.n)
         return criteria_rows(out)
 
 

@@ -136,7 +136,7 @@ def optimise(problem: Problem, *, out_dir=None, resume: bool = True, progress: b
         opt_state = jax.tree.map(jnp.asarray, state["opt_state"])
         if log:
             log(f"resuming from {ck_path} at step {state['step']} of {cfg.steps}")
-        obj.rollouts += state["rollouts"]  # this process's references plus the checkpointed run's
+        obj.count_rollouts(state["rollouts"])  # this process's references plus the checkpointed run's
         state["resumed_at"] = state["step"]
     else:
         raw = jnp.asarray(problem.raw0)

@@ -225,7 +225,10 @@ def write_report(path, problem: Problem, result: dict):
                   + (f"sigma0 = {comp['cma-es']['sigma0']:g}, population {comp['cma-es']['popsize']}; "
                      if comp["cma-es"] else "")
                   + f"random search uniform in [-{comp['random']['box']:g}, {comp['random']['box']:g}] per raw "
-                  "parameter). `tuning/compare.py` repeats this over several seeds.", "",
+                  "parameter). `tuning/compare.py` repeats this over several seeds."
+                  + (" The black-box optimisers ran in a thread of their own on the devices the "
+                     "gradient steps left idle, at the same time as them; each wall time is its "
+                     "method's own." if comp.get("alongside") else ""), "",
                   "| optimiser | best objective | wall time (s) |", "|---|---|---|",
                   f"| gradient ({result['grad_mode']} mode) | {comp['gradient']['best']:.6g} | {result['optimise_s']:.1f} |"]
         if comp["cma-es"]:

@@ -27,14 +27,16 @@ with :func:`biglide_jax.studies._tuned.tuned_gains_from_dir`.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import pathlib
 import time
 
 from ..io._json import jsonable as _clean
 from ..io._plotting import check_format
+from ..sim._batch import batch_devices, on_devices
 from ._config import TuneConfig, build_problem
-from ._evaluate import compare_blackbox, evaluate_result
+from ._evaluate import BackgroundComparison, compare_blackbox, evaluate_result
 from ._figures import comparison_figure, convergence_figure
 from ._optimise import CHECKPOINT, final_raw, optimise
 from ._report import _notes, _poles_json, write_history, write_report
@@ -56,18 +58,33 @@ def run_tune(config: TuneConfig, out_dir, *, params=None, resume=True, progress=
         log(f"{config.controller} on the {config.plant} plant, {obj.n} scenarios; references from "
             + ", ".join(sorted({r['source'] for r in obj.references})))
     base_val, base_J, _ = obj.value_gains(obj.baseline_gains)
-    state = optimise(problem, out_dir=out, resume=resume, progress=progress, callback=callback, log=log)
     tune_rollouts = config.steps * obj.n
-    raw, selected = final_raw(problem, state)
-    gains = problem.gains(raw)
-    tuned_val, tuned_J, _ = obj.value(raw, problem.final_eps)
+    compare = config.compare and config.steps > 0
+    devices = batch_devices()
+    background = None
+    if compare and len(devices) > 1:
+        if log:
+            log(f"CMA-ES and random search at the same budget ({tune_rollouts} rollouts), on "
+                f"{len(devices) - 1} of the {len(devices)} devices, alongside the gradient steps")
+        background = BackgroundComparison(problem, tune_rollouts, devices[1:])
+    try:
+        with on_devices(devices[:1]) if background else contextlib.nullcontext():
+            state = optimise(problem, out_dir=out, resume=resume, progress=progress,
+                             callback=callback, log=log)
+            raw, selected = final_raw(problem, state)
+            gains = problem.gains(raw)
+            tuned_val, tuned_J, _ = obj.value(raw, problem.final_eps)
+    except BaseException:
+        if background is not None:
+            background.cancel()
+        raise
+    blackbox = background.result() if background is not None else None
     counter = [0]
     ev = evaluate_result(problem, gains, out, counter=counter, log=log)
     comp = None
-    if config.compare and config.steps > 0:
-        before = obj.rollouts
-        comp = compare_blackbox(problem, state["history"], tune_rollouts, log=log)
-        comp["rollouts"] = obj.rollouts - before
+    if compare:
+        comp = compare_blackbox(problem, state["history"], tune_rollouts, log=log, blackbox=blackbox)
+        comp["alongside"] = background is not None
         comparison_figure(comp, base_val, out / f"compare.{fig_format}",
                           f"{config.controller}, {config.plant} plant: same objective, constraint, budget")
     rollouts = obj.rollouts + counter[0]
