@@ -76,7 +76,7 @@ and its step-doubling estimate (``error``: the largest
 
 **Determinism.** The fixed-step driver is elementwise along the batch and runs calls of
 ``lanes`` members per device while every device can be given one, the rest of a pass in
-calls of 8 or 64 (each padded; every size gives the same numbers bit for bit:
+calls of 8, 64 or ``lanes`` (each padded; every size gives the same numbers bit for bit:
 :func:`_calls`), the adaptive path in calls of its own ``lanes``
 (:func:`~biglide_jax.sim.run_stacked`); which members fall back depends on each member's
 own numbers only. So a member's result is the same bit for bit whatever batch it is in,
