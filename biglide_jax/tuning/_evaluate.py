@@ -149,6 +149,9 @@ class BackgroundComparison:
         """Wait for the comparison; its result (or its exception)."""
         try:
             return self._future.result()
+        except BaseException:  # interrupted while waiting too: stop after the current batch
+            self._stop.set()
+            raise
         finally:
             self._pool.shutdown()
 

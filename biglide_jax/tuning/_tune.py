@@ -68,7 +68,7 @@ def run_tune(config: TuneConfig, out_dir, *, params=None, resume=True, progress=
                 f"{len(devices) - 1} of the {len(devices)} devices, alongside the gradient steps")
         background = BackgroundComparison(problem, tune_rollouts, devices[1:])
     try:
-        with on_devices(devices[:1]) if background else contextlib.nullcontext():
+        with on_devices(devices[:1]) if background is not None else contextlib.nullcontext():
             state = optimise(problem, out_dir=out, resume=resume, progress=progress,
                              callback=callback, log=log)
             raw, selected = final_raw(problem, state)
