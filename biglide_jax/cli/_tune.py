@@ -94,7 +94,9 @@ def add_parser(sub, parents):
                     help="trisection rounds of the payload-capacity study (0: skip; default 6)")
     sp.add_argument("--no-exact", action="store_true", help="skip the exact-sign evaluation")
     sp.add_argument("--no-compare", action="store_true",
-                    help="skip CMA-ES and random search at the same budget (one seed each)")
+                    help="skip CMA-ES and random search at the same budget (one seed each; with "
+                         "more than one device they run on the devices the gradient steps leave "
+                         "idle, while those run)")
     add_format_option(sp)
     add_progress_option(sp)
     sp.set_defaults(func=cmd_tune)
