@@ -46,6 +46,13 @@ def _trace_append(trace, rollouts, value, best, seconds):
                       seconds=float(seconds)))
 
 
+def _cut_short(t0, seconds, stop) -> bool:
+    """Whether a search started at ``t0`` must stop: its ``seconds`` of wall time are
+    spent, or its ``stop()`` turned true (either may be None)."""
+    return ((seconds is not None and time.perf_counter() - t0 >= seconds)
+            or (stop is not None and stop()))
+
+
 def cma_es(problem, budget: int, *, sigma0: float = CMA_SIGMA0, seed: int = 0, popsize: int | None = None,
            progress=None, seconds: float | None = None, stop=None) -> dict:
     """CMA-ES on the raw parameters, ``budget`` rollouts (``budget // n`` evaluations), or
@@ -65,8 +72,7 @@ def cma_es(problem, budget: int, *, sigma0: float = CMA_SIGMA0, seed: int = 0, p
     es = cma.CMAEvolutionStrategy(x0, sigma0, opts)
     trace, best, best_x, used = [], np.inf, x0, 0
     t0 = time.perf_counter()
-    while used < evals and (used == 0 or ((seconds is None or time.perf_counter() - t0 < seconds)
-                                          and not (stop is not None and stop()))):
+    while used < evals and (used == 0 or not _cut_short(t0, seconds, stop)):
         xs = es.ask()
         xs = xs[: evals - used]
         # a generation is one batch of len(xs) n rollouts
@@ -100,8 +106,7 @@ def random_search(problem, budget: int, *, seed: int = 0, box: float = RANDOM_BO
     trace, best, best_x = [], np.inf, np.asarray(problem.raw0)
     t0 = time.perf_counter()
     for a in range(0, evals, RANDOM_BLOCK):
-        if a > 0 and ((seconds is not None and time.perf_counter() - t0 >= seconds)
-                      or (stop is not None and stop())):
+        if a > 0 and _cut_short(t0, seconds, stop):
             break
         # drawn block by block (the same sequence as one by one): a time-limited search
         # may be given a budget it never reaches
