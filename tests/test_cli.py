@@ -73,6 +73,8 @@ def test_modes_map_prints_table(capsys, tmp_path):
     (["simulate", "--dtype", "float32", "--engine", "adaptive"], "needs the fast engine"),
     (["reproduce", "--dtype", "float32"], "needs the fast engine"),
     (["tune", "--dtype", "float32", "--engine", "adaptive"], "fast engine"),
+    (["tune", "--gradient-rtol", "0.5"], "gradient tolerance 0.5 must be a number in (0, 0.01]"),
+    (["simulate", "--rtol=-1e-6"], "rtol = -1e-06 must be a number in (0, 1)"),
 ])
 def test_bad_input_exits_2_with_message(argv, pattern, capsys):
     assert main(argv) == 2

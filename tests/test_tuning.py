@@ -198,8 +198,11 @@ def test_parse_scenarios():
 # --------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def problem():
+    # The gradient at the reference path's tolerance, where it is checked against finite
+    # differences and its costs against the engine's; the default's looser one is checked
+    # against it (test_the_default_gradient_tolerance_*).
     cfg = tu.TuneConfig(controller="smc-bs", plant="rigid", scenarios=tuple((s.trajectory, s.dm) for s in SCEN),
-                        steps=6, checkpoint_every=2, grad_mode="forward", lr=0.1)
+                        steps=6, checkpoint_every=2, grad_mode="forward", lr=0.1, gradient_rtol=1e-7)
     return tu.build_problem(cfg, PARAMS)
 
 
@@ -308,28 +311,42 @@ def test_a_time_limited_random_search_draws_the_same_candidates(problem):
     assert all(t["seconds"] >= 0 for t in timed["trace"])
 
 
-def test_the_comparison_run_in_a_thread_is_the_one_run_alone(problem):
+def test_the_comparison_run_beside_the_steps_is_the_one_run_alone(problem):
     # biglide tune runs CMA-ES and random search in a thread of their own, on the devices
-    # its gradient steps leave idle (tuning/_evaluate.py, BackgroundComparison): their
-    # numbers are those of a run alone, and every rollout is counted once
-    from biglide_jax.tuning._evaluate import BackgroundComparison, run_blackbox
+    # its gradient steps leave idle (tuning/_alongside.py): their numbers are those of a
+    # run alone, and every rollout is counted once
+    import threading
+    from biglide_jax.tuning._alongside import Alongside
+    from biglide_jax.tuning._baselines import RANDOM_BLOCK
+    from biglide_jax.tuning._evaluate import run_blackbox
     obj = problem.objective
     budget = 12 * obj.n  # CMA-ES: a generation of 9 and one of 3; random search: one block
     alone = run_blackbox(problem, budget)
     before = obj.rollouts
-    background = BackgroundComparison(problem, budget, jax.devices()[-1:])
-    got = background.result()
+    with Alongside(jax.devices()[-1:]) as side:
+        assert side.beside
+        got = side.wait(side.submit(run_blackbox, problem, budget, stop=side.stopping.is_set))
     assert obj.rollouts - before == got["rollouts"] == 2 * budget
     for method in ("cma-es", "random"):
         assert [t["objective"] for t in got[method]["trace"]] == \
             [t["objective"] for t in alone[method]["trace"]]
         assert got[method]["best"] == alone[method]["best"]
-    # cancelled, it stops after its current batch, far short of its budget
-    from biglide_jax.tuning._baselines import RANDOM_BLOCK
-    background = BackgroundComparison(problem, 10 ** 6, jax.devices()[-1:])
-    background.cancel()
+    # left by an exception, it stops its task after the current batch, far short of its
+    # budget, and drops the tasks not begun
+    ran = []
+    with pytest.raises(RuntimeError):
+        with Alongside(jax.devices()[-1:]) as side:
+            side.submit(run_blackbox, problem, 10 ** 6, stop=side.stopping.is_set)
+            side.submit(ran.append, "dropped")
+            raise RuntimeError
     first_batches = (got["cma-es"]["popsize"] + RANDOM_BLOCK) * obj.n
     assert obj.rollouts - before - got["rollouts"] <= first_batches
+    assert ran == []
+    # with no device to spare, a task runs in the caller's thread when its result is asked for
+    side = Alongside(None)
+    task = side.submit(lambda: ran.append(threading.get_ident()) or len(ran))
+    assert not side.beside and ran == []
+    assert side.wait(task) == 1 and side.wait(task) == 1 and ran == [threading.get_ident()]
 
 
 def test_the_tuners_contract_holds_a_failed_scenario_to_its_cost():
@@ -365,6 +382,26 @@ def test_elastic_short_tune(elastic_problem, tmp_path):
     assert all(np.isfinite(r["objective"]) for r in hist)
     assert hist[-1]["objective"] < 0.9 * hist[0]["objective"]
     assert p.objective.nonfinite_grad_entries == 0
+    # the first step at the reference path's tolerance, the others at the gradient's once
+    # the scenario was stable at the step before
+    assert all(r["stable"] == 1 for r in hist)
+    assert [r["gradient_rtol"] for r in hist] == [p.objective.solver.rtol] + [tu.DEFAULT_GRADIENT_RTOL["elastic"]] * 2
+
+
+def test_the_default_gradient_tolerance_keeps_the_direction(elastic_problem):
+    """The looser tolerance of a settled tune's steps (1e-5) against the reference path's
+    (1e-7): the same direction, and costs near the verified ones."""
+    obj, eps = elastic_problem.objective, elastic_problem.eps_at(0)
+    raw = np.asarray(elastic_problem.raw0) + 0.2
+    assert obj.gradient_solver("forward", tu.DEFAULT_GRADIENT_RTOL["elastic"]).rtol == tu.DEFAULT_GRADIENT_RTOL["elastic"]
+    v_ref, g_ref, J_ref, _ = obj.value_and_grad(raw, eps, "forward")
+    v, g, J, _ = obj.value_and_grad(raw, eps, "forward", rtol=tu.DEFAULT_GRADIENT_RTOL["elastic"])
+    assert not np.array_equal(g, g_ref)  # another solve
+    cos = float(np.sum(g * g_ref) / (np.linalg.norm(g) * np.linalg.norm(g_ref)))
+    assert cos > 0.999, cos
+    assert v == pytest.approx(v_ref, rel=3e-3)
+    verified, _, _ = obj.value(raw, eps)
+    assert v == pytest.approx(verified, rel=3e-3)
 
 
 def test_failure_penalty_is_finite_and_pushes_back(problem):
@@ -410,12 +447,48 @@ def test_short_tune_lowers_objective_and_resumes(problem, tmp_path):
         for k in _COMPARE:
             assert a[k] == pytest.approx(b[k], rel=1e-9, abs=1e-12), (k, a["step"])
     np.testing.assert_allclose(again["raw"], full["raw"], rtol=1e-9)
+    # the iterates kept for the selection: the lowest along the history, resumed or not
+    want = sorted((r["objective"], r["step"]) for r in hist)[:tu.RECHECKED - 1]
+    assert [(e["objective"], e["step"]) for e in full["lowest"]] == want
+    assert [e["step"] for e in again["lowest"]] == [s for _, s in want]
     # the checkpoint of another configuration is refused
     other = tu.Problem(problem.config.__class__(**{**problem.config.__dict__, "lr": 0.05}),
                        problem.params, problem.scenarios, problem.param, problem.objective,
                        problem.raw0, problem.radius)
     with pytest.raises(bj.ConfigError):
         tu.optimise(other, out_dir=tmp_path / "cut", progress=False, measure=False)
+
+
+def test_the_tuned_point_is_chosen_by_verified_costs(problem):
+    """The steps' objectives are the gradient's own runs, unverified: the selection
+    evaluates the lowest iterates and the last update again on the engine and takes the
+    lowest verified value, whatever the history claimed."""
+    obj, eps = problem.objective, problem.final_eps
+    rng = np.random.default_rng(5)
+    raws = [np.asarray(problem.raw0) + rng.normal(scale=0.3, size=np.shape(problem.raw0)) for _ in range(4)]
+    vals, J, _ = obj.values(np.stack(raws), eps)
+    order = np.argsort(vals)
+    assert vals[order[0]] < vals[order[1]]
+    # the history ranks them the wrong way round: the worst point claims the lowest value
+    claimed = {int(i): float(c) for i, c in zip(order[::-1], (0.1, 0.2, 0.3))}
+    lowest = [dict(objective=claimed[i], raw=raws[i], step=10 + i) for i in order[::-1][:3]]
+    sel = tu.select_tuned(problem, dict(lowest=lowest, raw=raws[order[0]]))
+    np.testing.assert_array_equal(sel.raw, raws[order[0]])
+    assert sel.step is None and "last update" in sel.description
+    assert sel.value == vals[order[0]]
+    np.testing.assert_array_equal(sel.J, J[order[0]])
+    assert sel.history_gap == pytest.approx(max(abs(vals[i] - c) for i, c in claimed.items()), rel=1e-12)
+    # the best among the iterates of the history: its step
+    lowest = [dict(objective=0.5, raw=raws[i], step=10 + i) for i in order[:3]]
+    sel = tu.select_tuned(problem, dict(lowest=lowest, raw=raws[order[3]]))
+    assert sel.step == 10 + order[0] and sel.value == vals[order[0]]
+    # under eps annealing the earlier iterates were scored at wider eps: the last update
+    annealed = tu.Problem(problem.config.__class__(**{**problem.config.__dict__, "eps_final": 0.02}),
+                          problem.params, problem.scenarios, problem.param, problem.objective,
+                          problem.raw0, problem.radius)
+    sel = tu.select_tuned(annealed, dict(lowest=lowest, raw=raws[order[3]]))
+    np.testing.assert_array_equal(sel.raw, raws[order[3]])
+    assert sel.history_gap is None and "annealed" in sel.description
 
 
 def test_tuned_gains_from_dir(tmp_path):
@@ -486,6 +559,10 @@ def test_config_is_validated():
         tu.TuneConfig(tune_eps=True, eps_final=0.02).check()
     with pytest.raises(bj.ConfigError):
         tu.TuneConfig(eps_final=0.001).check()  # below the floor
+    with pytest.raises(bj.ConfigError, match="gradient tolerance"):
+        tu.TuneConfig(gradient_rtol=0.5).check()
+    assert tu.TuneConfig(plant="rigid").gradient_tolerance() == 1e-7
+    assert tu.TuneConfig(plant="rigid", gradient_rtol=1e-6).gradient_tolerance() == 1e-6
 
 
 @pytest.mark.slow

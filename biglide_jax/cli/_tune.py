@@ -11,7 +11,7 @@ import sys
 from ..controllers import DEFAULT_OMEGA
 from ..controllers._smc import DEFAULT_EPS
 from ..tuning import (
-    AGGREGATIONS, DEFAULT_B2, DEFAULT_CHECKPOINT_EVERY, DEFAULT_LR, DEFAULT_STEPS, FAMILIES, GRAD_MODES,
+    AGGREGATIONS, DEFAULT_B2, DEFAULT_CHECKPOINT_EVERY, DEFAULT_GRADIENT_RTOL, DEFAULT_LR, DEFAULT_STEPS, FAMILIES, GRAD_MODES,
     NORMALISATIONS, OPTIMIZERS, SCHEDULES, TuneConfig, parse_scenarios, run_tune,
 )
 from ..tuning._objective import (
@@ -87,6 +87,12 @@ def add_parser(sub, parents):
                          "(fixed steps of --engine-dt, the continuous adjoint, each scenario's "
                          "value checked at half the step and recomputed adaptive when it misses; "
                          "adaptive while every scenario fails)")
+    sp.add_argument("--gradient-rtol", type=number, metavar="RTOL",
+                    help="relative tolerance of the adaptive gradient's integration once a scenario "
+                         "is stable (before that, and on the reference path, 1e-7); default "
+                         + ", ".join(f"{v:g} on the {k} plant" for k, v in DEFAULT_GRADIENT_RTOL.items())
+                         + ": a step needs a direction, and every value the tune reports comes from "
+                         "the engine; the rigid plant's steps do not get cheaper")
     sp.add_argument("--checkpoint-every", type=int, default=DEFAULT_CHECKPOINT_EVERY, metavar="N",
                     help=f"checkpoint interval in steps (default {DEFAULT_CHECKPOINT_EVERY})")
     sp.add_argument("--fresh", action="store_true", help="ignore an existing checkpoint in DIR")
@@ -115,7 +121,7 @@ def config_from_args(args, params) -> TuneConfig:
         eps_floor=args.eps_floor, eps_final=args.eps_anneal, switching_max=args.switching_max,
         steps=args.steps, lr=args.lr, optimizer=args.optimizer, b2=args.b2, schedule=args.schedule,
         grad_mode=args.grad_mode, engine=args.engine, engine_dt=args.engine_dt, engine_dtype=args.dtype,
-        gradient=args.gradient,
+        gradient=args.gradient, gradient_rtol=args.gradient_rtol,
         checkpoint_every=args.checkpoint_every,
         capacity_iters=args.capacity_iters, exact_eval=not args.no_exact, compare=not args.no_compare,
     ).check()

@@ -71,6 +71,10 @@ class SolverConfig(eqx.Module):
         if self.differentiation not in DIFFERENTIATIONS:
             raise ConfigError(f"unknown differentiation {self.differentiation!r}; allowed: "
                               f"{', '.join(DIFFERENTIATIONS)}")
+        for name in ("rtol", "atol"):
+            tol = getattr(self, name)
+            if not (isinstance(tol, (int, float)) and 0.0 < tol < 1.0):
+                raise ConfigError(f"{name} = {tol!r} must be a number in (0, 1)")
         if self.solver in ("rk4", "heun") and self.dt is None:
             raise ConfigError(f"solver {self.solver!r} needs a fixed step dt")
         if self.dt is not None and not self.dt > 0:

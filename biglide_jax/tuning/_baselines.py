@@ -25,7 +25,7 @@ import time
 
 import numpy as np
 
-from ._optimise import optimise
+from ._optimise import optimise, select_tuned
 
 RANDOM_BOX = 5.0  # raw parameters drawn uniformly in [-5, 5]: sigmoid(5) = 0.993 covers the set
 CMA_SIGMA0 = 2.0  # initial CMA-ES step in raw units: a fifth of the random-search box
@@ -135,6 +135,6 @@ def gradient(problem, budget: int, progress: bool = False) -> dict:
     for k, row in enumerate(state["history"]):
         best = min(best, row["objective"])
         _trace_append(trace, (k + 1) * n, row["objective"], best, row["wall_s"])
-    raw = state["best"]["raw"]  # the best evaluated iterate, inside the budget
-    return dict(method="gradient", trace=trace, best=best, raw=raw, seconds=time.perf_counter() - t0,
-                steps=steps, grad_mode=state["grad_mode"])
+    tuned = select_tuned(prob, state)  # its iterates' values verified on the engine
+    return dict(method="gradient", trace=trace, best=tuned.value, raw=tuned.raw,
+                seconds=time.perf_counter() - t0, steps=steps, grad_mode=state["grad_mode"])

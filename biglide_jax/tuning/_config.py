@@ -47,6 +47,21 @@ OPTIMIZERS = ("adam", "adamw", "adabelief", "sgd")
 SCHEDULES = ("cosine", "constant", "exponential")
 GRAD_MODES = ("auto", "forward", "reverse")
 GRADIENTS = ("adaptive", "fast")
+# The adaptive gradient's relative tolerance once some scenario is stable (its absolute
+# one in the ratio of ``SolverConfig``'s defaults), per plant; before that, the reference
+# path's 1e-7. A step needs a direction, and every value the tuner reports comes from the
+# engine. On the elastic plant 1e-5 halves a step's cost (78-87 against 143 ms, medians
+# of warm default tunes), the mean gradient 0.3-9 % off a converged one (rtol 1e-10) at
+# tuned points (1e-7: 0.3-2 %), and the tunes are as good within the spread of the
+# optimiser's paths (five learning rates: 50.6558-50.6653 against 50.6506-50.6688). On
+# the rigid plant the steps are held by the stability of the stiff switching layer, not
+# by the tolerance (median steps 683 and 657 ms, in runs under load), and the looser
+# gradient's tunes were worse (0.3789 against 0.3770 for smc-bs, 0.3835 against 0.3825
+# for smc): the reference's tolerance there. While every scenario fails the only signal
+# is the gradient of the failure times of unstable loops, 39 % off at 1e-5 (9 % at
+# 1e-7), and a tune that took it stayed on the all-failing plateau for 110 steps instead
+# of 25 (BENCHMARKS.md, log row 73).
+DEFAULT_GRADIENT_RTOL = {"elastic": 1e-5, "rigid": 1e-7}
 EXACT_DT = 1e-4  # s: fixed RK4 step of the exact-sign evaluation (adaptive steps stall on sign(S))
 
 
@@ -92,6 +107,7 @@ class TuneConfig:
     # problem the fast gradient (1 ms steps, which the contract needs) costs 110 ms
     # against 135-180 ms and gains no wall time over a tune (BENCHMARKS.md, log row 67).
     gradient: str = "adaptive"
+    gradient_rtol: float | None = None  # the adaptive gradient's; None: the plant's default
     checkpoint_every: int = DEFAULT_CHECKPOINT_EVERY
     capacity_iters: int = 6
     exact_eval: bool = True
@@ -102,6 +118,11 @@ class TuneConfig:
         (``TUNE_ENGINE``) with this configuration's kind, base step and precision."""
         return dataclasses.replace(TUNE_ENGINE, kind=self.engine, dt=self.engine_dt,
                                    dtype=self.engine_dtype)
+
+    def gradient_tolerance(self) -> float:
+        """The adaptive gradient's relative tolerance once a scenario is stable:
+        ``gradient_rtol``, or the plant's :data:`DEFAULT_GRADIENT_RTOL`."""
+        return DEFAULT_GRADIENT_RTOL[self.plant] if self.gradient_rtol is None else float(self.gradient_rtol)
 
     def check(self):
         for value, what, allowed in (
@@ -126,6 +147,9 @@ class TuneConfig:
                 and 0 < self.engine_dt <= 0.01):
             raise ConfigError(f"engine step {self.engine_dt!r} s must be a number in (0, 0.01]")
         self.engine_settings()  # the engine checks its own dtype and kind together
+        if self.gradient_rtol is not None and not (
+                isinstance(self.gradient_rtol, (int, float)) and 0.0 < self.gradient_rtol <= 1e-2):
+            raise ConfigError(f"gradient tolerance {self.gradient_rtol!r} must be a number in (0, 0.01]")
         if not (0.0 < self.b2 < 1.0):
             raise ConfigError(f"b2 = {self.b2} must be in (0, 1)")
         if not (math.isfinite(self.lr) and self.lr > 0):

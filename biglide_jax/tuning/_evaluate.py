@@ -7,13 +7,10 @@ from __future__ import annotations
 
 import csv
 import pathlib
-import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from ..sim._batch import on_devices
 from ..sim._closedloop import SolverConfig
 from ..studies._capacity import payload_capacities
 from ..studies._eval import evaluate, parse_gain_table, read_table
@@ -128,51 +125,20 @@ def run_blackbox(problem: Problem, budget: int, *, seed: int = 0, stop=None) -> 
     return out
 
 
-class BackgroundComparison:
-    """:func:`run_blackbox` in a thread of its own, its batches on ``devices``
-    (:func:`~biglide_jax.sim.on_devices`), while the caller runs the gradient steps on
-    the others: a step's adaptive gradient is one single-threaded program, so on a
-    2-core machine it leaves one core idle, which the comparison (15 s of a default
-    ``biglide tune`` run after the steps) can use. Its numbers are those it gives when
-    run alone (a member's numbers do not depend on its devices)."""
-
-    def __init__(self, problem: Problem, budget: int, devices, *, seed: int = 0):
-        self._stop = threading.Event()
-        self._pool = ThreadPoolExecutor(1, thread_name_prefix="biglide-compare")
-        self._future = self._pool.submit(self._run, problem, budget, tuple(devices), seed)
-
-    def _run(self, problem, budget, devices, seed):
-        with on_devices(devices):
-            return run_blackbox(problem, budget, seed=seed, stop=self._stop.is_set)
-
-    def result(self) -> dict:
-        """Wait for the comparison; its result (or its exception)."""
-        try:
-            return self._future.result()
-        except BaseException:  # interrupted while waiting too: stop after the current batch
-            self._stop.set()
-            raise
-        finally:
-            self._pool.shutdown()
-
-    def cancel(self):
-        """Stop it after its current batch and wait for that."""
-        self._stop.set()
-        self._pool.shutdown(wait=True)
-
-
-def compare_blackbox(problem: Problem, history, budget: int, *, seed: int = 0, log=None,
-                     blackbox: dict | None = None) -> dict:
+def compare_blackbox(problem: Problem, history, budget: int, tuned_value: float, *, seed: int = 0,
+                     log=None, blackbox: dict | None = None) -> dict:
     """CMA-ES and random search on the same objective, constraint and rollout budget,
-    beside the gradient tuner's ``history``; ``blackbox``: their :func:`run_blackbox`
-    result where it was run already (:class:`BackgroundComparison`), else they run here."""
+    beside the gradient tuner's ``history`` (its trace: the steps' own values) and its
+    verified result ``tuned_value`` (its best); ``blackbox``: their :func:`run_blackbox`
+    result where it was run already (beside the steps: :class:`~._alongside.Alongside`),
+    else they run here."""
     n = problem.objective.n
     out = dict(budget=int(budget), seed=seed)
     best, trace = np.inf, []
     for k, row in enumerate(history[: max(budget // n, 1)]):
         best = min(best, row["objective"])
         trace.append(dict(rollouts=(k + 1) * n, objective=row["objective"], best=best))
-    out["gradient"] = dict(best=float(best), trace=trace)
+    out["gradient"] = dict(best=float(tuned_value), trace=trace)
     if blackbox is None:
         if log:
             log(f"CMA-ES and random search at the same budget ({budget} rollouts)")

@@ -267,8 +267,7 @@ class Objective:
     def _build(self):
         self._spec = CostSpec(self.iae_weight, self.fail_penalty, self.horizon, self.survival_weight)
         self._param_arg = Constant(self.param)  # hashed and keyed by its content (sim/_traced.py)
-        self._fwd_solver = dataclasses.replace(self.solver, differentiation="forward")
-        self._rev_solver = dataclasses.replace(self.solver, differentiation="reverse")
+        self._gradient_solvers = {}  # (mode, rtol) -> SolverConfig
         self._scales = np.asarray(self._s_iae), np.asarray(self._s_isv)
         self._gathered = {}  # lanes -> the scenarios' stacked arrays at those lanes
 
@@ -355,7 +354,17 @@ class Objective:
         J, aux = self.per_scenario_gains(gains_list)
         return float(self._agg(jnp.asarray(J))), J, aux
 
-    def _adaptive_gradients(self, raw, eps, mode, redo):
+    def gradient_solver(self, mode: str, rtol: float | None = None) -> SolverConfig:
+        """The adaptive gradient's solver: this objective's (the reference path's) in
+        ``mode``, at relative tolerance ``rtol`` where given (the absolute one scaled
+        with it)."""
+        key = (mode, rtol)
+        if key not in self._gradient_solvers:
+            tol = {} if rtol is None else dict(rtol=rtol, atol=rtol * self.solver.atol / self.solver.rtol)
+            self._gradient_solvers[key] = dataclasses.replace(self.solver, differentiation=mode, **tol)
+        return self._gradient_solvers[key]
+
+    def _adaptive_gradients(self, raw, eps, mode, redo, rtol):
         """Per-scenario gradients and metrics of the scenarios ``redo`` on the adaptive path.
 
         Every scenario keeps its own lane of the batch of ``n`` (the others hold copies of
@@ -364,7 +373,8 @@ class Objective:
         full adaptive batch whichever others are recomputed with it.
         """
         lanes = np.where(np.isin(np.arange(self.n), redo), np.arange(self.n), redo[0])
-        program, solver = (_JACOBIANS, self._fwd_solver) if mode == "forward" else (_GRADIENTS, self._rev_solver)
+        program = _JACOBIANS if mode == "forward" else _GRADIENTS
+        solver = self.gradient_solver(mode, rtol)
         (_, metrics), jac = program(self._spec, self.ctrl, self._param_arg, raw, self._eps(eps),
                                     *self._args(lanes), solver)
         return np.asarray(jac).reshape(self.n, -1), jax.tree.map(np.asarray, metrics)
@@ -379,7 +389,7 @@ class Objective:
         ok, _ = step_doubling_check(_summed(finer), _summed(at_h), self.engine.contract)
         return np.array(jac).reshape(self.n, -1), finer, ok
 
-    def value_and_grad(self, raw, eps=None, mode="reverse", fast=False):
+    def value_and_grad(self, raw, eps=None, mode="reverse", fast=False, rtol=None):
         """Objective, its gradient with respect to ``raw`` and the per-scenario details.
 
         The adaptive gradient unless ``fast`` (as ``biglide tune``, whose default
@@ -389,7 +399,11 @@ class Objective:
         scenario that fails the check is recomputed, value and gradient, on the adaptive
         path, in ``mode``. On the adaptive path every scenario: forward mode, one
         ``jacfwd`` per scenario (which also yields the costs); reverse mode, one ``grad``
-        per scenario (diffrax's checkpointed adjoint).
+        per scenario (diffrax's checkpointed adjoint); at this objective's solver
+        tolerance (the reference path's), or at ``rtol`` where given
+        (:meth:`gradient_solver`; ``biglide tune``: ``TuneConfig.gradient_rtol`` once a
+        scenario is stable). The costs returned are that run's, unverified: what the
+        tuner reports as a result comes from :meth:`value` / :meth:`values`.
         """
         if mode not in ("forward", "reverse"):
             raise ConfigError(f"unknown gradient mode {mode!r}; allowed: forward, reverse")
@@ -406,7 +420,7 @@ class Objective:
         else:
             jac, metrics, redo = None, None, np.arange(n)
         if redo.size:
-            jac_a, met_a = self._adaptive_gradients(raw, eps, mode, redo)
+            jac_a, met_a = self._adaptive_gradients(raw, eps, mode, redo, rtol)
             if jac is None:
                 jac, metrics = jac_a, dict(met_a, engine=np.full(n, -1, np.int32))
             else:

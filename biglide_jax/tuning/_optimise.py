@@ -15,6 +15,13 @@ rates, against 11 of 11 with the adaptive gradient (BENCHMARKS.md, log row 67). 
 scenario is stable its criteria dominate the gradient, and the fast one is within
 0.2 % of the reference there (1.5 % for the set).
 
+**At which tolerance.** The adaptive gradient follows the same rule: at the reference
+path's tolerance (the objective's solver, rtol 1e-7) while every scenario fails, at
+``gradient_rtol`` (by default the plant's :data:`~._config.DEFAULT_GRADIENT_RTOL`: 1e-5 on
+the elastic plant, where it costs half as much) once one was stable at the step before.
+The steps' objectives are then that run's own and unverified, so the tuned point is
+chosen by verified costs (:func:`select_tuned`).
+
 A checkpoint (``DIR/checkpoint.pkl``, every ``checkpoint_every`` steps) holds the raw
 parameters, the optimiser state and the history; a tune started again with the same
 options (the same :meth:`TuneConfig.key`) in the same directory resumes from it and
@@ -23,6 +30,7 @@ continues the same history.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import pathlib
 import pickle
@@ -40,6 +48,10 @@ from .._errors import ConfigError
 from ._config import Problem, TuneConfig, make_optimizer
 
 CHECKPOINT = "checkpoint.pkl"
+# How many iterates the selection of the tuned point evaluates again on the engine (the
+# lowest along the history and the last update): one batch of RECHECKED x n runs, a
+# CMA-ES generation's size at the default problem.
+RECHECKED = 8
 
 
 def measure_costs(problem: Problem, raw, modes=("forward", "reverse"), repeats: int = 3) -> dict:
@@ -118,7 +130,8 @@ def _load_checkpoint(path: pathlib.Path, config: TuneConfig):
 
 def optimise(problem: Problem, *, out_dir=None, resume: bool = True, progress: bool = True,
              callback: Callable | None = None, log=None, measure: bool = True) -> dict:
-    """Run the gradient tuner; returns the state (history, best raw, timings, rollouts).
+    """Run the gradient tuner; returns the state (history, the lowest iterates along it, the
+    last update ``raw``, timings, rollouts).
 
     ``callback(step, row)`` is called after each step (it may raise to interrupt: the
     last checkpoint then lets a new call resume). ``measure=False`` skips the timing of
@@ -141,7 +154,7 @@ def optimise(problem: Problem, *, out_dir=None, resume: bool = True, progress: b
     else:
         raw = jnp.asarray(problem.raw0)
         opt_state = opt.init(raw)
-        state = dict(key=cfg.key(), step=0, history=[], best=None, rollouts=obj.rollouts,
+        state = dict(key=cfg.key(), step=0, history=[], lowest=[], rollouts=obj.rollouts,
                      timings={}, grad_mode=None, elapsed_s=0.0, resumed_at=None)
     # Gradient mode: by measurement (auto) or as given.
     if state["grad_mode"] is None and not measure:
@@ -178,21 +191,22 @@ def optimise(problem: Problem, *, out_dir=None, resume: bool = True, progress: b
             k = state["step"]
             eps = problem.eps_at(k)
             t0 = time.perf_counter()
-            fast = (cfg.gradient == "fast" and bool(state["history"])
-                    and state["history"][-1]["stable"] > 0)
+            settled = bool(state["history"]) and state["history"][-1]["stable"] > 0
+            fast = cfg.gradient == "fast" and settled
             before = obj.fallbacks
-            val, grad, J, aux = obj.value_and_grad(raw, eps, mode, fast=fast)
+            val, grad, J, aux = obj.value_and_grad(raw, eps, mode, fast=fast,
+                                                   rtol=cfg.gradient_tolerance() if settled else None)
             dt = time.perf_counter() - t0
             gains = problem.param.gains(raw, eps)
             row = dict(step=k, objective=val, **_terms(problem, J, aux), lr=float(lr_fn(k)),
                        grad_norm=float(np.linalg.norm(grad)), nonfinite_zeroed=obj.nonfinite_grad_entries,
                        rollouts=obj.rollouts, gradient="fast" if fast else "adaptive",
+                       gradient_rtol=cfg.gradient_tolerance() if settled else obj.solver.rtol,
                        recomputed=obj.fallbacks - before,
                        wall_s=round(elapsed0 + time.perf_counter() - t_run, 3), step_s=round(dt, 4),
                        **_gain_columns(gains))
             state["history"].append(row)
-            if state["best"] is None or val < state["best"]["objective"]:
-                state["best"] = dict(objective=val, raw=np.asarray(raw), step=k)
+            state["lowest"] = _keep_lowest(state["lowest"], dict(objective=val, raw=np.asarray(raw), step=k))
             updates, opt_state = opt.update(jnp.asarray(grad), opt_state, raw)
             raw = optax.apply_updates(raw, updates)
             state["step"] = k + 1
@@ -216,13 +230,52 @@ def optimise(problem: Problem, *, out_dir=None, resume: bool = True, progress: b
     return state
 
 
-def final_raw(problem: Problem, state: dict) -> tuple[np.ndarray, str]:
-    """The tuned point: the best evaluated iterate (or the last one under eps annealing)."""
-    if problem.config.eps_final is not None or state["best"] is None:
-        return np.asarray(state["raw"]), "last iterate (eps annealed)"
-    # the last update was never evaluated: evaluate it and keep the better
-    v_last, _, _ = problem.objective.value(state["raw"], problem.final_eps)
-    if v_last < state["best"]["objective"]:
-        return np.asarray(state["raw"]), f"last iterate (objective {v_last:.6g})"
-    b = state["best"]
-    return np.asarray(b["raw"]), f"best iterate, step {b['step']} (objective {b['objective']:.6g})"
+def _keep_lowest(lowest: list, entry: dict) -> list:
+    """The :data:`RECHECKED` - 1 iterates of lowest objective along the history, ``entry``
+    among them where it belongs (ties: the earlier step first)."""
+    return sorted(lowest + [entry], key=lambda e: (e["objective"], e["step"]))[:RECHECKED - 1]
+
+
+@dataclasses.dataclass(frozen=True)
+class Selection:
+    """The tuned point and its verified cost (the engine's, :meth:`Objective.values`)."""
+
+    raw: np.ndarray
+    value: float
+    J: np.ndarray  # per scenario
+    aux: dict  # the per-scenario details of :meth:`Objective.per_candidate`
+    step: int | None  # the iterate's step; None for the last update (never a step's point)
+    description: str
+    # Largest |history objective - engine value| over the re-evaluated iterates that
+    # have a history value: how far the gradient's own runs (at its tolerance) were
+    # from the verified costs there. None when no such iterate was re-evaluated.
+    history_gap: float | None
+
+
+def select_tuned(problem: Problem, state: dict) -> Selection:
+    """The tuned point, chosen by verified costs.
+
+    The history's objective is the gradient's own run, at the gradient's tolerance
+    (:meth:`TuneConfig.gradient_tolerance`) and unverified, so the tuned point is chosen
+    among the :data:`RECHECKED` - 1 iterates lowest along it and the last update (never
+    evaluated), all evaluated again in one batch on the engine: the lowest engine value
+    wins (ties: the lower along the history). Under eps annealing the last update only:
+    the earlier iterates were scored at wider eps.
+    """
+    obj, eps = problem.objective, problem.final_eps
+    last = dict(objective=None, raw=np.asarray(state["raw"]), step=None)
+    annealed = problem.config.eps_final is not None
+    cands = [last] if annealed else list(state.get("lowest", [])) + [last]
+    vals, J, aux = obj.values(np.stack([c["raw"] for c in cands]), eps)
+    i = int(np.argmin(vals))
+    c = cands[i]
+    gaps = [abs(v - e["objective"]) for v, e in zip(vals, cands) if e["objective"] is not None]
+    if annealed:
+        what = "last iterate (eps annealed)"
+    elif c["step"] is None:
+        what = f"last update, the lowest of {len(cands)} iterates evaluated again on the engine"
+    else:
+        what = f"step {c['step']}, the lowest of {len(cands)} iterates evaluated again on the engine"
+    return Selection(raw=c["raw"], value=float(vals[i]), J=J[i], aux={k: v[i] for k, v in aux.items()},
+                     step=c["step"], description=f"{what} (objective {vals[i]:.6g})",
+                     history_gap=float(max(gaps)) if gaps else None)

@@ -111,7 +111,15 @@ def write_report(path, problem: Problem, result: dict):
         + f", learning rate {cfg.lr:g} with a {cfg.schedule} schedule, "
         f"{cfg.steps} steps, started at pole placement (omega = {cfg.omega:g} rad/s); the result is the "
         f"{result['selected']}.",
-        f"- Gradient: {result['grad_mode']} mode ({'chosen by measurement' if cfg.grad_mode == 'auto' else 'as set by --grad-mode'}).",
+        f"- Gradient: {result['grad_mode']} mode ({'chosen by measurement' if cfg.grad_mode == 'auto' else 'as set by --grad-mode'})"
+        + (", fixed steps where the engine verifies them, else" if cfg.gradient == "fast" else ",")
+        + f" adaptive at rtol {cfg.gradient_tolerance():g} once a scenario is stable (before, "
+        f"{obj.solver.rtol:g}). A step's objective (history.csv, the convergence figure, the "
+        "gradient's trace in the comparison) is that run's own, unverified"
+        + (f": at the iterates evaluated again on the engine it was within {result['history_gap']:.2g} of "
+           "the verified value" if result.get("history_gap") is not None else "")
+        + ". Every other number here comes from the engine (fixed steps checked by step doubling) "
+        "or the adaptive reference.",
         "",
         "### References of the normalisation",
         "",

@@ -36,9 +36,10 @@ from ..io._json import jsonable as _clean
 from ..io._plotting import check_format
 from ..sim._batch import batch_devices, on_devices
 from ._config import TuneConfig, build_problem
-from ._evaluate import BackgroundComparison, compare_blackbox, evaluate_result
+from ._alongside import Alongside
+from ._evaluate import compare_blackbox, evaluate_result, run_blackbox
 from ._figures import comparison_figure, convergence_figure
-from ._optimise import CHECKPOINT, final_raw, optimise
+from ._optimise import CHECKPOINT, optimise, select_tuned
 from ._report import _notes, _poles_json, write_history, write_report
 
 
@@ -57,36 +58,42 @@ def run_tune(config: TuneConfig, out_dir, *, params=None, resume=True, progress=
     if log:
         log(f"{config.controller} on the {config.plant} plant, {obj.n} scenarios; references from "
             + ", ".join(sorted({r['source'] for r in obj.references})))
-    base_val, base_J, _ = obj.value_gains(obj.baseline_gains)
     tune_rollouts = config.steps * obj.n
     compare = config.compare and config.steps > 0
     devices = batch_devices()
-    background = None
-    if compare and len(devices) > 1:
-        if log:
-            log(f"CMA-ES and random search at the same budget ({tune_rollouts} rollouts), on "
-                f"{len(devices) - 1} of the {len(devices)} devices, alongside the gradient steps")
-        background = BackgroundComparison(problem, tune_rollouts, devices[1:])
-    try:
-        with on_devices(devices[:1]) if background is not None else contextlib.nullcontext():
+    fig_title = f"{config.controller}, {config.plant} plant"
+    # The baseline's value, the comparison and the figures beside the steps where there
+    # is a device to spare; with one, after them, in this thread (Alongside).
+    with Alongside(devices[1:] if len(devices) > 1 else None) as side:
+        where = (f", on {len(devices) - 1} of the {len(devices)} devices, alongside the gradient steps"
+                 if side.beside else "")
+
+        def comparison():
+            if log:
+                log(f"CMA-ES and random search at the same budget ({tune_rollouts} rollouts){where}")
+            return run_blackbox(problem, tune_rollouts, stop=side.stopping.is_set)
+
+        baseline = side.submit(obj.value_gains, obj.baseline_gains)
+        blackbox = side.submit(comparison) if compare else None
+        with on_devices(devices[:1]) if side.beside else contextlib.nullcontext():
             state = optimise(problem, out_dir=out, resume=resume, progress=progress,
                              callback=callback, log=log)
-            raw, selected = final_raw(problem, state)
-            gains = problem.gains(raw)
-            tuned_val, tuned_J, _ = obj.value(raw, problem.final_eps)
-    except BaseException:
-        if background is not None:
-            background.cancel()
-        raise
-    blackbox = background.result() if background is not None else None
-    counter = [0]
-    ev = evaluate_result(problem, gains, out, counter=counter, log=log)
-    comp = None
-    if compare:
-        comp = compare_blackbox(problem, state["history"], tune_rollouts, log=log, blackbox=blackbox)
-        comp["alongside"] = background is not None
-        comparison_figure(comp, base_val, out / f"compare.{fig_format}",
-                          f"{config.controller}, {config.plant} plant: same objective, constraint, budget")
+            tuned = select_tuned(problem, state)
+            gains = problem.gains(tuned.raw)
+        base_val, base_J, _ = side.wait(baseline)
+        figures = [side.submit(convergence_figure, state["history"], base_val, out / f"convergence.{fig_format}",
+                               f"{fig_title}, {config.objective}")]
+        comp = None
+        if compare:
+            comp = compare_blackbox(problem, state["history"], tune_rollouts, tuned.value,
+                                    blackbox=side.wait(blackbox))
+            comp["alongside"] = side.beside
+            figures.append(side.submit(comparison_figure, comp, base_val, out / f"compare.{fig_format}",
+                                       f"{fig_title}: same objective, constraint, budget"))
+        counter = [0]
+        ev = evaluate_result(problem, gains, out, counter=counter, log=log)
+        for f in figures:
+            side.wait(f)
     rollouts = obj.rollouts + counter[0]
     base_g = obj.baseline_gains[0]
     par = problem.param
@@ -99,22 +106,21 @@ def run_tune(config: TuneConfig, out_dir, *, params=None, resume=True, progress=
     gains_d = gains.as_dict()
     (out / "gains.json").write_text(json.dumps(gains_d, indent=2) + "\n")
     write_history(out / "history.csv", state["history"])
-    convergence_figure(state["history"], base_val, out / f"convergence.{fig_format}",
-                       f"{config.controller}, {config.plant} plant, {config.objective}")
     result = dict(
         controller=config.controller, plant=config.plant, measurement=config.measurement,
         out=str(out), gains=gains_d, baseline_gains=base_g.as_dict(),
         baseline_gains_per_scenario=[g.as_dict() for g in obj.baseline_gains]
         if par.pose_dependent else None,
-        objective=tuned_val, baseline_objective=base_val,
-        scenario_costs=dict(zip([s.label for s in problem.scenarios], map(float, tuned_J))),
+        objective=tuned.value, baseline_objective=base_val,
+        scenario_costs=dict(zip([s.label for s in problem.scenarios], map(float, tuned.J))),
         baseline_scenario_costs=dict(zip([s.label for s in problem.scenarios], map(float, base_J))),
         rollouts=int(rollouts), tune_rollouts=int(tune_rollouts), steps=config.steps,
         poles=_poles_json(poles_all["tuned"]["linear"]),
         poles_strict=_poles_json(poles_all["tuned"]["strict"]) if par.has_switching else None,
         poles_all=poles_all, pole_bound=problem.radius, strict=config.strict,
         feasible=par.feasible(gains, strict=False), feasible_strict=par.feasible(gains, strict=True),
-        grad_mode=state["grad_mode"], timings=state["timings"], selected=selected,
+        grad_mode=state["grad_mode"], timings=state["timings"], selected=tuned.description,
+        history_gap=tuned.history_gap, gradient_rtol=config.gradient_tolerance(),
         optimise_s=state["elapsed_s"], resumed_at=state.get("resumed_at"),
         stable=sum(r["stable"] for r in ev["tanh"]["tuned"]),
         baseline_stable=sum(r["stable"] for r in ev["tanh"]["baseline"]), n_scenarios=obj.n,
