@@ -10,7 +10,10 @@ constrained parameterisation, each rollout counted (a gradient counts as the rol
 it differentiates). Writes into ``--out`` (default ``results/compare/CONTROLLER-PLANT``):
 ``trace.csv`` (method, seed, rollouts, seconds, objective, best so far), ``compare.png``
 (best objective against rollouts and against wall time), ``table.md`` (the table of ``tuning/README.md``) and
-``summary.json``. The last stdout line is the summary as JSON.
+``summary.json``. The last stdout line is the summary as JSON. The gradient's trace holds
+its steps' own values (its adaptive runs, at the gradient's tolerance, unverified); its
+best, in the table and the summary, is its tuned point's value on the engine (verified),
+as CMA-ES's and random search's values are.
 """
 
 from __future__ import annotations
@@ -125,7 +128,9 @@ def main(argv=None):
     def agg(method):
         sel = [r for r in runs if r["method"] == method]
         b = [r["best"] for r in sel]
-        at_wall = [best_within(r, wall) for r in sel]
+        # the gradient tuner at its own wall time: its result, verified (its trace holds
+        # its steps' own values, at the gradient's tolerance)
+        at_wall = [r["best"] if r["method"] == "gradient" else best_within(r, wall) for r in sel]
         return dict(best=min(b), median=float(np.median(b)), worst=max(b),
                     at_gradient_wall_time=dict(best=float(np.nanmin(at_wall)) if np.any(np.isfinite(at_wall)) else None,
                                                median=float(np.nanmedian(at_wall)) if np.any(np.isfinite(at_wall)) else None),
