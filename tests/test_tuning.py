@@ -388,6 +388,17 @@ def test_elastic_short_tune(elastic_problem, tmp_path):
     assert [r["gradient_rtol"] for r in hist] == [p.objective.solver.rtol] + [tu.DEFAULT_GRADIENT_RTOL["elastic"]] * 2
 
 
+def test_the_reference_tolerance_asked_for_is_the_reference_solver(problem):
+    # the rigid plant's default gradient tolerance is the reference's: the same solver,
+    # not a copy whose absolute tolerance differs in its last bit (another program)
+    obj = problem.objective
+    assert tu.TuneConfig(plant="rigid").gradient_tolerance() == obj.solver.rtol
+    assert obj.gradient_solver("reverse", obj.solver.rtol) == obj.gradient_solver("reverse")
+    assert obj.gradient_solver("reverse").atol == obj.solver.atol
+    loose = obj.gradient_solver("reverse", 1e-5)
+    assert loose.rtol == 1e-5 and loose.atol == pytest.approx(1e-8, rel=1e-12)
+
+
 def test_the_default_gradient_tolerance_keeps_the_direction(elastic_problem):
     """The looser tolerance of a settled tune's steps (1e-5) against the reference path's
     (1e-7): the same direction, and costs near the verified ones."""

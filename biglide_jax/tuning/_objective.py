@@ -267,7 +267,6 @@ class Objective:
     def _build(self):
         self._spec = CostSpec(self.iae_weight, self.fail_penalty, self.horizon, self.survival_weight)
         self._param_arg = Constant(self.param)  # hashed and keyed by its content (sim/_traced.py)
-        self._gradient_solvers = {}  # (mode, rtol) -> SolverConfig
         self._scales = np.asarray(self._s_iae), np.asarray(self._s_isv)
         self._gathered = {}  # lanes -> the scenarios' stacked arrays at those lanes
 
@@ -356,13 +355,12 @@ class Objective:
 
     def gradient_solver(self, mode: str, rtol: float | None = None) -> SolverConfig:
         """The adaptive gradient's solver: this objective's (the reference path's) in
-        ``mode``, at relative tolerance ``rtol`` where given (the absolute one scaled
-        with it)."""
-        key = (mode, rtol)
-        if key not in self._gradient_solvers:
-            tol = {} if rtol is None else dict(rtol=rtol, atol=rtol * self.solver.atol / self.solver.rtol)
-            self._gradient_solvers[key] = dataclasses.replace(self.solver, differentiation=mode, **tol)
-        return self._gradient_solvers[key]
+        ``mode``, at relative tolerance ``rtol`` where given and different (the absolute
+        one scaled with it: a scaled copy of an equal tolerance would differ in its last
+        bit, and be another program to compile)."""
+        same = rtol is None or rtol == self.solver.rtol
+        tol = {} if same else dict(rtol=rtol, atol=self.solver.atol * (rtol / self.solver.rtol))
+        return dataclasses.replace(self.solver, differentiation=mode, **tol)
 
     def _adaptive_gradients(self, raw, eps, mode, redo, rtol):
         """Per-scenario gradients and metrics of the scenarios ``redo`` on the adaptive path.

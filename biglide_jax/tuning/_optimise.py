@@ -193,15 +193,15 @@ def optimise(problem: Problem, *, out_dir=None, resume: bool = True, progress: b
             t0 = time.perf_counter()
             settled = bool(state["history"]) and state["history"][-1]["stable"] > 0
             fast = cfg.gradient == "fast" and settled
+            rtol = cfg.gradient_tolerance() if settled else None  # None: the reference's
             before = obj.fallbacks
-            val, grad, J, aux = obj.value_and_grad(raw, eps, mode, fast=fast,
-                                                   rtol=cfg.gradient_tolerance() if settled else None)
+            val, grad, J, aux = obj.value_and_grad(raw, eps, mode, fast=fast, rtol=rtol)
             dt = time.perf_counter() - t0
             gains = problem.param.gains(raw, eps)
             row = dict(step=k, objective=val, **_terms(problem, J, aux), lr=float(lr_fn(k)),
                        grad_norm=float(np.linalg.norm(grad)), nonfinite_zeroed=obj.nonfinite_grad_entries,
                        rollouts=obj.rollouts, gradient="fast" if fast else "adaptive",
-                       gradient_rtol=cfg.gradient_tolerance() if settled else obj.solver.rtol,
+                       gradient_rtol=obj.solver.rtol if rtol is None else rtol,
                        recomputed=obj.fallbacks - before,
                        wall_s=round(elapsed0 + time.perf_counter() - t_run, 3), step_s=round(dt, 4),
                        **_gain_columns(gains))
