@@ -110,7 +110,7 @@ def run_blackbox(problem: Problem, budget: int, *, seed: int = 0, stop=None) -> 
     tuner's objective and constraint at ``budget`` rollouts each; ``stop()`` cuts both
     short (checked per batch)."""
     t0 = time.perf_counter()
-    out = {}
+    out = dict(seed=seed)
     if bb.have_cma():
         r = bb.cma_es(problem, budget, seed=seed, stop=stop)
         out["cma-es"] = dict(best=float(r["best"]), trace=r["trace"], seconds=r["seconds"],
@@ -125,24 +125,18 @@ def run_blackbox(problem: Problem, budget: int, *, seed: int = 0, stop=None) -> 
     return out
 
 
-def compare_blackbox(problem: Problem, history, budget: int, tuned_value: float, *, seed: int = 0,
-                     log=None, blackbox: dict | None = None) -> dict:
-    """CMA-ES and random search on the same objective, constraint and rollout budget,
-    beside the gradient tuner's ``history`` (its trace: the steps' own values) and its
-    verified result ``tuned_value`` (its best); ``blackbox``: their :func:`run_blackbox`
-    result where it was run already (beside the steps: :class:`~._alongside.Alongside`),
-    else they run here."""
+def compare_blackbox(problem: Problem, history, budget: int, tuned_value: float, blackbox: dict) -> dict:
+    """CMA-ES and random search (``blackbox``: their :func:`run_blackbox` result, run
+    beside the steps by :class:`~._alongside.Alongside`) on the same objective,
+    constraint and rollout budget, beside the gradient tuner's ``history`` (its trace:
+    the steps' own values) and its verified result ``tuned_value`` (its best)."""
     n = problem.objective.n
-    out = dict(budget=int(budget), seed=seed)
+    out = dict(budget=int(budget))
     best, trace = np.inf, []
     for k, row in enumerate(history[: max(budget // n, 1)]):
         best = min(best, row["objective"])
         trace.append(dict(rollouts=(k + 1) * n, objective=row["objective"], best=best))
     out["gradient"] = dict(best=float(tuned_value), trace=trace)
-    if blackbox is None:
-        if log:
-            log(f"CMA-ES and random search at the same budget ({budget} rollouts)")
-        blackbox = run_blackbox(problem, budget, seed=seed)
     out.update(blackbox)
     others = [out[m]["best"] for m in ("cma-es", "random") if out[m] is not None]
     out["gradient_lowest"] = bool(all(out["gradient"]["best"] < v for v in others))

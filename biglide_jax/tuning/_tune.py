@@ -86,7 +86,7 @@ def run_tune(config: TuneConfig, out_dir, *, params=None, resume=True, progress=
         comp = None
         if compare:
             comp = compare_blackbox(problem, state["history"], tune_rollouts, tuned.value,
-                                    blackbox=side.wait(blackbox))
+                                    side.wait(blackbox))
             comp["alongside"] = side.beside
             figures.append(side.submit(comparison_figure, comp, base_val, out / f"compare.{fig_format}",
                                        f"{fig_title}: same objective, constraint, budget"))
