@@ -10,7 +10,7 @@ import jax
 import pytest
 
 import biglide_jax as bj
-from biglide_jax.cli import CACHE_ENV, main, use_compilation_cache
+from biglide_jax.cli import CACHE_ENV, MIN_COMPILE_TIME_ENV, main, use_compilation_cache
 
 
 def _last_json(capsys):
@@ -164,15 +164,38 @@ def test_reproduce_writes_everything(tmp_path, capsys):
 ])
 def test_commands_keep_compiled_programs(monkeypatch, tmp_path, jax_dir, setting, expected):
     before = jax.config.jax_compilation_cache_dir
+    min_before = jax.config.jax_persistent_cache_min_compile_time_secs
     for name, value in (("JAX_COMPILATION_CACHE_DIR", jax_dir), (CACHE_ENV, setting)):
         if value is None:
             monkeypatch.delenv(name, raising=False)
         else:
             monkeypatch.setenv(name, value.format(tmp=tmp_path))
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    monkeypatch.delenv(MIN_COMPILE_TIME_ENV, raising=False)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
     try:
         use_compilation_cache()
         got = jax.config.jax_compilation_cache_dir
         assert got == (before if expected is None else expected.format(tmp=tmp_path))
+        # where the command keeps the programs it keeps every one, the small ones too;
+        # where the user's JAX setting rules, it is left alone
+        kept_all = jax.config.jax_persistent_cache_min_compile_time_secs == 0.0
+        assert kept_all == (expected is not None)
     finally:
         jax.config.update("jax_compilation_cache_dir", before)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", min_before)
+
+
+def test_a_users_minimum_compile_time_is_kept(monkeypatch, tmp_path):
+    before = jax.config.jax_compilation_cache_dir
+    min_before = jax.config.jax_persistent_cache_min_compile_time_secs
+    monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
+    monkeypatch.setenv(CACHE_ENV, str(tmp_path / "mine"))
+    monkeypatch.setenv(MIN_COMPILE_TIME_ENV, "2")
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
+    try:
+        use_compilation_cache()
+        assert jax.config.jax_persistent_cache_min_compile_time_secs == 2.0
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", min_before)

@@ -52,6 +52,7 @@ def use_all_cores():
 
 CACHE_ENV = "BIGLIDE_COMPILATION_CACHE"
 CACHE_OFF = ("off", "0", "no", "false")
+MIN_COMPILE_TIME_ENV = "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"
 
 
 def default_cache_dir() -> str:
@@ -65,15 +66,21 @@ def use_compilation_cache():
     off), unless the user set JAX's own ``JAX_COMPILATION_CACHE_DIR``, which JAX reads.
 
     Most of a command's first run is XLA compiling its programs, once per device (a fresh
-    ``biglide eval`` of 1,024 rows: 13 s, of which the rollouts take under 1 s); a program
-    is cached when it took over a second to compile, and a cached one is the executable
-    the compiling run produced, so no result changes."""
+    ``biglide eval`` of 1,024 rows: 13 s, of which the rollouts take under 1 s). Every
+    program is kept, the small ones too (JAX keeps only those that took a second to
+    compile, unless ``JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS`` says otherwise): the
+    host side's array operations are one small program each, 40-140 ms to compile and
+    milliseconds to load, and a warm ``biglide tune`` compiled 131 of them again, 6 s of
+    its time (BENCHMARKS.md, log row 74). A cached program is the executable the
+    compiling run produced, so no result changes."""
     if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
         return
     setting = os.environ.get(CACHE_ENV, "").strip()
     if setting.lower() in CACHE_OFF:
         return
     jax.config.update("jax_compilation_cache_dir", setting or default_cache_dir())
+    if MIN_COMPILE_TIME_ENV not in os.environ:
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 
 def skip_runtime_checks():

@@ -47,17 +47,20 @@ def _eval_rows(problem: Problem, table_path, names, *, sign="tanh", solver=Solve
     return out, res.attrs["rollouts"]
 
 
-def evaluate_result(problem: Problem, gains, out_dir, *, counter, log=None) -> dict:
+def evaluate_criteria(problem: Problem, gains, out_dir, *, log=None) -> dict:
     """Baseline against tuned per scenario, evaluated independently of the objective by
-    ``biglide eval``'s code on ``DIR/gains.csv``: tanh (as tuned) and exact sign; capacities.
+    ``biglide eval``'s code on ``DIR/gains.csv``: tanh (as tuned) and exact sign.
 
-    A pose-dependent baseline (PID) follows each start pose's effective mass (one gain set per trajectory),
-    which a gain table cannot express: it is evaluated with ``run_batch`` instead.
+    Returns ``{"tanh": {"baseline": rows, "tuned": rows}, "exact": ..., "eval_s",
+    "rollouts"}``. A pose-dependent baseline (PID) follows each start pose's effective
+    mass (one gain set per trajectory), which a gain table cannot express: it is
+    evaluated with ``run_batch`` instead.
     """
-    cfg, obj, params = problem.config, problem.objective, problem.params
+    cfg, obj = problem.config, problem.objective
     out = pathlib.Path(out_dir)
     ev = {}
     t0 = time.perf_counter()
+    rollouts = 0
     per_pose = problem.param.pose_dependent
     rows = {"tuned": gains.as_dict()}
     if not per_pose:
@@ -70,39 +73,62 @@ def evaluate_result(problem: Problem, gains, out_dir, *, counter, log=None) -> d
         if sign == "exact" and log:
             log(f"exact-sign evaluation (fixed RK4 step {EXACT_DT:g} s)")
         res, n = _eval_rows(problem, out / "gains.csv", names, sign=sign, solver=sol)
-        counter[0] += n
+        rollouts += n
         if per_pose:
             res["baseline"] = obj.evaluate(obj.baseline_gains, sign=sign, solver=sol)
         ev[sign] = dict(baseline=res["baseline"], tuned=res["tuned"])
     ev["eval_s"] = time.perf_counter() - t0
-    base_rows, tuned_rows = ev["tanh"]["baseline"], ev["tanh"]["tuned"]
-    # Payload capacity (the study of `biglide reproduce`), on the trajectories of the set.
-    cap = {}
-    if cfg.capacity_iters > 0:
-        t0 = time.perf_counter()
-        names = sorted({s.trajectory for s in problem.scenarios})
-        ctrl = obj.ctrl
-        base = {t: ctrl.default_gains(cfg.omega, paper_trajectory(t).start) for t in names}
-        tuned = {t: gains for t in names}
-        dm_max = float(params.dm_paper)
-        # Beyond the study's range too, for information: up to three times the paper's
-        # payload. All four searches share each round's batch.
-        searches = [(base, dm_max), (tuned, dm_max), (base, 3 * dm_max), (tuned, 3 * dm_max)]
-        found = payload_capacities(params, cfg.plant, cfg.controller, searches,
-                                   iters=cfg.capacity_iters, measurement=cfg.measurement,
-                                   counter=counter)
-        for label, per in zip(("baseline", "tuned"), found[:2]):
-            cap[label] = dict(per_trajectory=per, capacity=min(per.values()))
-        cap["dm_max"] = dm_max
-        ext = {label: dict(per_trajectory=per, capacity=min(per.values()))
-               for label, per in zip(("baseline", "tuned"), found[2:])}
-        cap["extended"] = dict(dm_max=3 * dm_max, **ext)
-        cap["seconds"] = time.perf_counter() - t0
-    ev["capacity"] = cap
-    ev["targets"] = targets(base_rows, tuned_rows, cap.get("baseline", {}).get("capacity"),
-                            cap.get("tuned", {}).get("capacity"))
+    ev["rollouts"] = rollouts
     return ev
 
+
+def evaluate_capacity(problem: Problem, gains) -> dict:
+    """Payload capacities of the baseline and the tuned gains (the study of ``biglide
+    reproduce``) on the trajectories of the set, over the paper's payload range and,
+    for information, up to three times the paper's payload; ``{}`` with
+    ``capacity_iters`` 0. ``rollouts`` and ``seconds`` give what it cost."""
+    cfg, obj, params = problem.config, problem.objective, problem.params
+    if cfg.capacity_iters <= 0:
+        return {}
+    t0 = time.perf_counter()
+    counter = [0]
+    names = sorted({s.trajectory for s in problem.scenarios})
+    ctrl = obj.ctrl
+    base = {t: ctrl.default_gains(cfg.omega, paper_trajectory(t).start) for t in names}
+    tuned = {t: gains for t in names}
+    dm_max = float(params.dm_paper)
+    # All four searches share each round's batch.
+    searches = [(base, dm_max), (tuned, dm_max), (base, 3 * dm_max), (tuned, 3 * dm_max)]
+    found = payload_capacities(params, cfg.plant, cfg.controller, searches,
+                               iters=cfg.capacity_iters, measurement=cfg.measurement,
+                               counter=counter)
+    cap = {label: dict(per_trajectory=per, capacity=min(per.values()))
+           for label, per in zip(("baseline", "tuned"), found[:2])}
+    cap["dm_max"] = dm_max
+    ext = {label: dict(per_trajectory=per, capacity=min(per.values()))
+           for label, per in zip(("baseline", "tuned"), found[2:])}
+    cap["extended"] = dict(dm_max=3 * dm_max, **ext)
+    cap["seconds"] = time.perf_counter() - t0
+    cap["rollouts"] = counter[0]
+    return cap
+
+
+def assemble_evaluation(criteria: dict, cap: dict) -> dict:
+    """The evaluation of :func:`evaluate_result` from its two parts, with the targets."""
+    ev = dict(criteria, capacity=cap)
+    ev["targets"] = targets(criteria["tanh"]["baseline"], criteria["tanh"]["tuned"],
+                            cap.get("baseline", {}).get("capacity"), cap.get("tuned", {}).get("capacity"))
+    return ev
+
+
+def evaluate_result(problem: Problem, gains, out_dir, *, counter, log=None) -> dict:
+    """The tuned gains against the baseline: :func:`evaluate_criteria` and
+    :func:`evaluate_capacity` one after the other (``biglide tune`` runs them side by
+    side); ``counter[0]`` counts their rollouts."""
+    criteria = evaluate_criteria(problem, gains, out_dir, log=log)
+    cap = evaluate_capacity(problem, gains)
+    counter[0] += criteria["rollouts"] + cap.get("rollouts", 0)
+    return assemble_evaluation(criteria, cap)
 
 
 def run_blackbox(problem: Problem, budget: int, *, seed: int = 0, stop=None) -> dict:

@@ -254,8 +254,9 @@ def write_report(path, problem: Problem, result: dict):
         if f"{m}_grad_s" in tm:
             lines.append(f"- One {m}-mode gradient over the same batch: {tm[f'{m}_grad_s'] * 1e3:.1f} ms = "
                          f"**{tm[f'{m}_ratio']:.1f} x** the forward rollouts (compile {tm[f'{m}_compile_s']:.1f} s).")
-    lines += [f"- Optimisation wall time {result['optimise_s']:.1f} s; evaluation {ev['eval_s']:.1f} s; capacity "
-              f"{cap.get('seconds', 0.0):.1f} s.", "",
+    together = " at the same time, on different devices" if ev.get("side_by_side") else ""
+    lines += [f"- Optimisation wall time {result['optimise_s']:.1f} s; evaluation {ev['eval_s']:.1f} s and capacity "
+              f"{cap.get('seconds', 0.0):.1f} s{together}.", "",
               "## Convergence", "", f"![convergence](convergence.{result.get('fig_format', 'png')})", ""]
     if result.get("notes"):
         lines += ["## Notes", ""] + [f"- {n}" for n in result["notes"]] + [""]

@@ -37,7 +37,8 @@ from ..io._plotting import check_format
 from ..sim._batch import batch_devices, on_devices
 from ._config import TuneConfig, build_problem
 from ._alongside import Alongside
-from ._evaluate import compare_blackbox, evaluate_result, run_blackbox
+from ._evaluate import (assemble_evaluation, compare_blackbox, evaluate_capacity, evaluate_criteria,
+                        run_blackbox)
 from ._figures import comparison_figure, convergence_figure
 from ._optimise import CHECKPOINT, optimise, select_tuned
 from ._report import _notes, _poles_json, write_history, write_report
@@ -80,6 +81,9 @@ def run_tune(config: TuneConfig, out_dir, *, params=None, resume=True, progress=
                              callback=callback, log=log)
             tuned = select_tuned(problem, state)
             gains = problem.gains(tuned.raw)
+        # The criteria on the spare device while the capacity searches run on the first:
+        # both are rounds of small batches, each of which keeps one device busy.
+        criteria = side.submit(evaluate_criteria, problem, gains, out, log=log)
         base_val, base_J, _ = side.wait(baseline)
         figures = [side.submit(convergence_figure, state["history"], base_val, out / f"convergence.{fig_format}",
                                f"{fig_title}, {config.objective}")]
@@ -90,11 +94,13 @@ def run_tune(config: TuneConfig, out_dir, *, params=None, resume=True, progress=
             comp["alongside"] = side.beside
             figures.append(side.submit(comparison_figure, comp, base_val, out / f"compare.{fig_format}",
                                        f"{fig_title}: same objective, constraint, budget"))
-        counter = [0]
-        ev = evaluate_result(problem, gains, out, counter=counter, log=log)
+        with on_devices(devices[:1]) if side.beside else contextlib.nullcontext():
+            cap = evaluate_capacity(problem, gains)
+        ev = assemble_evaluation(side.wait(criteria), cap)
+        ev["side_by_side"] = side.beside
         for f in figures:
             side.wait(f)
-    rollouts = obj.rollouts + counter[0]
+    rollouts = obj.rollouts + ev["rollouts"] + cap.get("rollouts", 0)
     base_g = obj.baseline_gains[0]
     par = problem.param
     poles_all = {
