@@ -388,6 +388,30 @@ def test_elastic_short_tune(elastic_problem, tmp_path):
     assert [r["gradient_rtol"] for r in hist] == [p.objective.solver.rtol] + [tu.DEFAULT_GRADIENT_RTOL["elastic"]] * 2
 
 
+def test_the_first_step_is_the_measurements_gradient(elastic_problem, tmp_path, monkeypatch):
+    """The measurement of the gradient's cost ends with the first step's very call (raw0,
+    eps_at(0), the reference tolerance), so the tune takes that result instead of computing
+    it again: the same history as a tune that measures nothing, one gradient fewer."""
+    p = elastic_problem
+    plain = tu.optimise(p, out_dir=tmp_path / "plain", progress=False, measure=False)["history"]
+    obj = p.objective
+    calls = []
+    real = type(obj).value_and_grad
+
+    def counted(self, *args, **kwargs):
+        calls.append(args)
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(type(obj), "value_and_grad", counted)
+    state = tu.optimise(p, out_dir=tmp_path / "measured", progress=False, measure=True)
+    timing = ("wall_s", "step_s", "rollouts")  # the measurement's rollouts are counted too
+    same = lambda hist: [{k: v for k, v in r.items() if k not in timing} for r in hist]
+    assert same(state["history"]) == same(plain)
+    # one compiling call and MEASURE_REPEATS timed ones, then the steps after the first
+    assert len(calls) == 1 + tu._optimise.MEASURE_REPEATS + len(plain) - 1
+    assert state["timings"]["forward_grad_s"] > 0
+
+
 def test_the_reference_tolerance_asked_for_is_the_reference_solver(problem):
     # the rigid plant's default gradient tolerance is the reference's: the same solver,
     # not a copy whose absolute tolerance differs in its last bit (another program)

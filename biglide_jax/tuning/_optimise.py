@@ -52,15 +52,23 @@ CHECKPOINT = "checkpoint.pkl"
 # lowest along the history and the last update): one batch of RECHECKED x n runs, a
 # CMA-ES generation's size at the default problem.
 RECHECKED = 8
+# Timed runs per cost in a tune's measurement (after a first, which loads or compiles):
+# the report's timings, not a choice (the mode is given unless ``grad_mode`` is auto,
+# which takes measure_costs' default).
+MEASURE_REPEATS = 1
 
 
-def measure_costs(problem: Problem, raw, modes=("forward", "reverse"), repeats: int = 3) -> dict:
-    """Wall time of one batch of forward rollouts and of one gradient per mode (compiled).
+def measure_costs(problem: Problem, raw, modes=("forward", "reverse"), repeats: int = 3,
+                  results: dict | None = None) -> dict:
+    """Wall time of one batch of forward rollouts and of one gradient per mode (compiled),
+    the median of ``repeats`` runs after a first.
 
     Returns ``{"forward_rollout_s", "rollout_compile_s", "<mode>_grad_s", "<mode>_ratio",
     "<mode>_compile_s"}`` (the compile times include the first run), the modes those of
     the adaptive path and, with the fast gradient, ``fast``;
-    every evaluation counts its rollouts in ``problem.objective.rollouts``.
+    every evaluation counts its rollouts in ``problem.objective.rollouts``. ``results``,
+    where given, receives each mode's last ``value_and_grad`` result: the tuner's first
+    step at ``raw`` (the reference tolerance, ``eps_at(0)``), which it need not compute again.
     """
     obj, eps = problem.objective, problem.eps_at(0)
     out = {}
@@ -83,8 +91,10 @@ def measure_costs(problem: Problem, raw, modes=("forward", "reverse"), repeats: 
         ts = []
         for _ in range(repeats):
             t0 = time.perf_counter()
-            obj.value_and_grad(raw, eps, **how)
+            last = obj.value_and_grad(raw, eps, **how)
             ts.append(time.perf_counter() - t0)
+        if results is not None:
+            results[mode] = last
         out[f"{mode}_grad_s"] = float(np.median(ts))
         out[f"{mode}_ratio"] = out[f"{mode}_grad_s"] / out["forward_rollout_s"]
     return out
@@ -161,12 +171,14 @@ def optimise(problem: Problem, *, out_dir=None, resume: bool = True, progress: b
         if cfg.grad_mode == "auto":
             raise ConfigError("grad_mode auto needs the measurement")
         state["grad_mode"] = cfg.grad_mode
+    measured = {}  # the measurement's gradients at the start: the first step's
     if state["grad_mode"] is None:
         if cfg.grad_mode == "auto":
-            costs = measure_costs(problem, raw)
+            costs = measure_costs(problem, raw, results=measured)
             mode = min(("forward", "reverse"), key=lambda m: costs[f"{m}_grad_s"])
         else:
-            costs = measure_costs(problem, raw, modes=(cfg.grad_mode,))
+            costs = measure_costs(problem, raw, modes=(cfg.grad_mode,), repeats=MEASURE_REPEATS,
+                                  results=measured)
             mode = cfg.grad_mode
         state["timings"] = costs
         state["grad_mode"] = mode
@@ -195,7 +207,10 @@ def optimise(problem: Problem, *, out_dir=None, resume: bool = True, progress: b
             fast = cfg.gradient == "fast" and settled
             rtol = cfg.gradient_tolerance() if settled else None  # None: the reference's
             before = obj.fallbacks
-            val, grad, J, aux = obj.value_and_grad(raw, eps, mode, fast=fast, rtol=rtol)
+            if k == 0 and mode in measured:  # the same call (raw0, eps_at(0), the reference tolerance)
+                val, grad, J, aux = measured.pop(mode)
+            else:
+                val, grad, J, aux = obj.value_and_grad(raw, eps, mode, fast=fast, rtol=rtol)
             dt = time.perf_counter() - t0
             gains = problem.param.gains(raw, eps)
             row = dict(step=k, objective=val, **_terms(problem, J, aux), lr=float(lr_fn(k)),
