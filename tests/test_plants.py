@@ -493,3 +493,22 @@ def test_failure_flags_outside():
                        _elastic_state((0.0, 0.04)).at[3].set(jnp.nan)])
     codes = _np(jax.jit(jax.vmap(elastic.failure_flags))(batch))
     assert codes[0] == 0 and codes[1] != 0 and codes[2] != 0
+
+
+@pytest.mark.parametrize("kind, measurement, friction", [("elastic", "link", "smooth"),
+                                                         ("elastic", "motor", "none"),
+                                                         ("rigid", "link", "smooth")])
+def test_plants_at_payloads_are_the_stacked_plants(kind, measurement, friction):
+    # make_plants builds a batch on the host by putting the payloads into one plant: it
+    # must be, leaf for leaf and bit for bit, the plants make_plant gives stacked
+    dms = [0.0, 0.3, 0.816, 0.3, 2.0]
+    batch = bj.plants.make_plants(PARAMS, kind, dms, measurement=measurement, friction=friction)
+    one_by_one = bj.stack([bj.plants.make_plant(PARAMS, kind, d, measurement=measurement, friction=friction)
+                           for d in dms])
+    got, want = jax.tree.leaves(batch), jax.tree.leaves(one_by_one)
+    assert jax.tree.structure(batch) == jax.tree.structure(one_by_one)
+    assert all(np.array_equal(np.asarray(a), np.asarray(b)) and np.shape(a) == np.shape(b)
+               and np.asarray(a).dtype == np.asarray(b).dtype
+               for a, b in zip(got, want))
+    with pytest.raises(bj.ParameterError, match="-0.1"):
+        bj.plants.make_plants(PARAMS, kind, [0.0, -0.1])

@@ -9,7 +9,7 @@ from ..sim._batch import stack
 from ..sim._engine import run_members
 from ..sim._closedloop import SolverConfig
 from ..trajectories._trajectories import PAPER_TRAJECTORIES, paper_trajectory
-from ._simulate import make_plant
+from ..plants._registry import make_plants
 
 
 def payload_capacity(params, kind, name, *, dm_max, iters=6, measurement="link",
@@ -51,9 +51,11 @@ def payload_capacities(params, kind, name, searches, *, iters=6, measurement="li
     dm_max = np.array([d for _, _, d in lines])
     n = len(lines)
 
+    gains_2, trajs_2 = stack(g + g), stack(trajs + trajs)  # every round: two points per line
+
     def stable(dms):
-        plants = [make_plant(params, kind, d, measurement=measurement) for d in dms]
-        out = run_members(stack(plants), ctrl, stack(g + g), stack(trajs + trajs), engine=engine,
+        plants = make_plants(params, kind, dms, measurement=measurement)
+        out = run_members(plants, ctrl, gains_2, trajs_2, engine=engine,
                           progress=progress, solver=solver)
         if counter is not None:
             counter[0] += 2 * n

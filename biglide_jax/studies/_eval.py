@@ -13,9 +13,7 @@ import pathlib
 import sys
 import time
 
-import equinox as eqx
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 from tqdm.auto import tqdm
@@ -27,7 +25,7 @@ from ..sim._engine import Engine, as_engine, engine_labels, run_members
 from ..sim._closedloop import SolverConfig, failure_reason
 from ..trajectories._trajectories import paper_trajectory
 from ._dask import check_cluster_options, cluster_client, map_chunks
-from ._simulate import make_plant
+from ..plants._registry import make_plants
 from ._table import CRITERIA_TYPES, typed_frame
 
 AXES = ("x", "y")
@@ -155,13 +153,13 @@ def eval_members(task: EvalTask, gain_values: dict, ti, di) -> dict:
     ctrl = make_controller(task.controller, task.params, task.sign)
     gtype = ctrl.gains_type
     n = len(ti)
-    gains = gtype(**{k: jnp.asarray(gain_values[k]) for k in gtype.KEYS})
+    # the batch built on the host (NumPy): no device operation per block
+    gains = gtype(**{k: np.asarray(gain_values[k], dtype=float) for k in gtype.KEYS})
     trajs = [paper_trajectory(t) for t in task.trajectories]
-    stacked_traj = jax.tree.map(lambda *xs: jnp.stack(xs), *trajs)
+    stacked_traj = jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *trajs)
     traj_b = jax.tree.map(lambda x: x[np.asarray(ti)], stacked_traj)
-    base = make_plant(task.params, task.plant, 0.0, measurement=task.measurement)
-    plants = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), base)
-    plants = _with_dm(plants, np.asarray(task.dms, dtype=float)[np.asarray(di)])
+    plants = make_plants(task.params, task.plant, np.asarray(task.dms, dtype=float)[np.asarray(di)],
+                         measurement=task.measurement)
     return run_members(plants, ctrl, gains, traj_b, engine=task.engine, lanes=task.lanes,
                        start=task.start, solver=task.solver)
 
@@ -258,10 +256,6 @@ def evaluate(controller: str, table: GainTable, *, trajectories=("T1", "T2", "T3
              **{c: "float64" for c in gain_columns(gtype.KEYS)}, **CRITERIA_TYPES, "engine": "str"}
     return typed_frame(result_rows, types, dict(seconds=seconds, rollouts=n,
                                                 marginal_rollouts_per_s=timer.marginal_rate()))
-
-
-def _with_dm(plants, dms):
-    return eqx.tree_at(lambda p: p.dm, plants, jnp.asarray(dms))
 
 
 class _Timer:

@@ -6,11 +6,11 @@ from __future__ import annotations
 from ..controllers import DEFAULT_OMEGA, design_measurement, make_controller
 from ..model._params import Params
 from ..plants._modes import calibrate_damping
+from ..plants._registry import make_plants
 from ..sim._batch import criteria_rows, stack
 from ..sim._closedloop import SolverConfig
 from ..sim._engine import run_members
 from ..trajectories._trajectories import paper_trajectory
-from ._simulate import make_plant
 
 N_SAVE = 201  # samples of each plotted time series
 
@@ -38,9 +38,9 @@ def study(params, kind, controllers, trajectories, dms, *, measurement=None, gai
         members = [(t, dm) for t in trajectories for dm in dms]
         trajs = [paper_trajectory(t) for t, _ in members]
         meas = design_measurement(name) if measurement is None else measurement
-        plants = [make_plant(params, kind, dm, measurement=meas) for _, dm in members]
+        plants = make_plants(params, kind, [dm for _, dm in members], measurement=meas)
         g = [gains[name] if gains else ctrl.default_gains(omega, tr.start) for tr in trajs]
-        out = run_members(stack(plants), ctrl, stack(g), stack(trajs), n_save=n_save,
+        out = run_members(plants, ctrl, stack(g), stack(trajs), n_save=n_save,
                           progress=progress, solver=solver, engine=engine)
         for i, ((t, dm), row) in enumerate(zip(members, criteria_rows(out))):
             rows.append(dict(controller=name, trajectory=t, dm=dm, **row))
