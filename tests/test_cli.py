@@ -3,6 +3,7 @@
 import csv
 import json
 import os
+import shlex
 import subprocess
 import sys
 
@@ -128,6 +129,21 @@ def test_console_script_no_traceback():
                          capture_output=True, text=True, timeout=300)
     assert out.returncode == 2
     assert "outside the workspace" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_the_executable_ends_with_its_output_complete(tmp_path):
+    # biglide's executable (cli.run) ends the process at once after the command: what
+    # the command printed to a pipe must all be there, and a reader that goes away early
+    # gets no traceback
+    full = subprocess.run([sys.executable, "-m", "biglide_jax.cli", "params"],
+                          capture_output=True, text=True, timeout=300)
+    assert full.returncode == 0, full.stderr
+    names = [line.split()[0] for line in full.stdout.splitlines()[1:] if line.strip()]
+    assert len(names) > 20 and "a" in names
+    assert full.stdout.endswith("\n")
+    cut = subprocess.run(f"{shlex.quote(sys.executable)} -m biglide_jax.cli params | head -n 1",
+                         shell=True, capture_output=True, text=True, timeout=300)
+    assert cut.stdout.startswith("name") and "Traceback" not in cut.stderr
 
 
 def test_import_leaves_matplotlib_backend_alone():

@@ -10,6 +10,7 @@ stderr and exit code 2; no traceback.
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import sys
 
@@ -114,5 +115,23 @@ def main(argv=None) -> int:
         return 130
 
 
+def run():
+    """The ``biglide`` executable: :func:`main`, then the process ends at once.
+
+    When a command returns, every file it wrote is closed and its workers (threads, a
+    Dask cluster) are stopped; what remains is the interpreter tearing down what JAX
+    holds (its backends, every loaded executable) and the modules: 1.4-2 s of a default
+    ``biglide tune`` (BENCHMARKS.md, log row 74), which this exit skips after flushing
+    the output. :func:`main`, which tests and scripts call, returns as usual."""
+    try:
+        code = main()
+        sys.stdout.flush()
+        sys.stderr.flush()
+    except BrokenPipeError:  # the reader has gone (``biglide params | head``): no traceback
+        code = 1
+    logging.shutdown()
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()
