@@ -16,7 +16,7 @@ from ._config import (
     DEFAULT_B2, DEFAULT_CHECKPOINT_EVERY, DEFAULT_GRADIENT_RTOL, DEFAULT_LR, DEFAULT_STEPS, EXACT_DT,
     GRAD_MODES, GRADIENTS, OPTIMIZERS, SCHEDULES, Problem, TuneConfig, build_problem, make_optimizer,
 )
-from ._evaluate import compare_blackbox, evaluate_result, write_gain_table
+from ._evaluate import compare_blackbox, evaluate_capacity, evaluate_criteria, evaluate_result, write_gain_table
 from ._objective import AGGREGATIONS, NORMALISATIONS, Objective, Scenario, aggregate, parse_scenarios
 from ._optimise import CHECKPOINT, RECHECKED, Selection, measure_costs, optimise, select_tuned
 from ._param import FAMILIES, make_parameterisation
@@ -28,7 +28,7 @@ __all__ = [
     "DEFAULT_CHECKPOINT_EVERY", "DEFAULT_GRADIENT_RTOL", "DEFAULT_LR", "DEFAULT_STEPS", "EXACT_DT", "FAMILIES",
     "GRAD_MODES", "GRADIENTS", "NORMALISATIONS", "OPTIMIZERS", "Objective", "Problem", "RANDOM_BOX", "RECHECKED",
     "SCHEDULES", "Scenario", "Selection", "TuneConfig", "aggregate", "build_problem", "cma_es", "compare_blackbox",
-    "evaluate_result", "gradient", "make_optimizer", "make_parameterisation", "measure_costs", "optimise",
+    "evaluate_capacity", "evaluate_criteria", "evaluate_result", "gradient", "make_optimizer", "make_parameterisation", "measure_costs", "optimise",
     "parse_scenarios", "random_search", "read_history", "run_tune", "select_tuned", "targets", "tuned_gains_from_dir",
     "write_gain_table", "write_history", "write_report",
 ]
