@@ -52,9 +52,9 @@ CHECKPOINT = "checkpoint.pkl"
 # lowest along the history and the last update): one batch of RECHECKED x n runs, a
 # CMA-ES generation's size at the default problem.
 RECHECKED = 8
-# Timed runs per cost in a tune's measurement (after a first, which loads or compiles):
-# the report's timings, not a choice (the mode is given unless ``grad_mode`` is auto,
-# which takes measure_costs' default).
+# Timed runs of each cost in a tune's measurement, after a first that loads or compiles:
+# with the gradient mode given they only inform the report's timings (``grad_mode``
+# auto chooses the mode by them and keeps measure_costs' default of 3).
 MEASURE_REPEATS = 1
 
 
