@@ -152,7 +152,6 @@ def eval_members(task: EvalTask, gain_values: dict, ti, di) -> dict:
     worker; :func:`~biglide_jax.sim.run_members`'s arrays."""
     ctrl = make_controller(task.controller, task.params, task.sign)
     gtype = ctrl.gains_type
-    n = len(ti)
     # the batch built on the host (NumPy): no device operation per block
     gains = gtype(**{k: np.asarray(gain_values[k], dtype=float) for k in gtype.KEYS})
     trajs = [paper_trajectory(t) for t in task.trajectories]
