@@ -66,6 +66,21 @@ def bisect_crossing(margin, at, like):
     return jax.lax.stop_gradient(jax.lax.fori_loop(0, _BISECTIONS, halve, bracket)[1])
 
 
+def locate_in_step(margin, Z0, f0, Z1, f1, t1, h, crossed):
+    """The state and time where each ``crossed`` member's margin reached zero inside the
+    step of size ``h`` (one per member) from ``Z0`` to ``Z1`` that ended at ``t1``
+    (``f0``, ``f1``: the field at its ends; batch-last states): bisection on the step's
+    cubic Hermite interpolant, the state (criteria included) taken there, on the failed
+    side of the limit. A member whose step start is not inside the limits (a stiff
+    blow-up) keeps the step's end."""
+    def at(theta):
+        return hermite(Z0, f0, Z1, f1, h, theta)
+
+    ok = crossed & (margin(Z0) > 0) & jnp.all(jnp.isfinite(Z0), axis=0)
+    hi = bisect_crossing(margin, at, t1)
+    return jnp.where(ok[None, :], at(hi), Z1), jnp.where(ok, t1 - h + hi * h, t1)
+
+
 def rk4_tableau():
     """Classic RK4 as ``(a, b, c, needed)`` Python floats, for :func:`step_back`."""
     a = [[float(v) for v in np.asarray(row)] for row in RK4_TABLEAU.a_lower]

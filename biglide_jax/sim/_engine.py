@@ -46,10 +46,15 @@ same arrays as :func:`~biglide_jax.sim.run_stacked`, the adaptive diffrax path, 
    refined members of a sweep shrink by a median of about 3 per halving, not 32 (of 625
    whose ratio exceeded 32 at 1 ms, 26 passed at 0.5 ms, a pass that costs about what
    the adaptive path does per member; BENCHMARKS.md, log row 71).
-3. **Fallback.** A member still unverified, and every member of a batch that the fixed-step
-   driver cannot run (sampled control, time series asked for) or that the check cannot
-   verify, runs on the adaptive diffrax path (``solver``), the reference the tests compare
-   against. The check cannot verify a discontinuous law (the exact sign,
+3. **Fallback.** A member still unverified runs with adaptive steps of its own
+   (:func:`~biglide_jax.sim._lanes.integrate_adaptive`: Tsit5 with diffrax's error
+   control, every member its own step size, on the fixed-step driver's batch-last
+   layout and field, from the same start states) at ``engine.fallback``'s tolerances,
+   rtol 1e-8 and atol 1e-11: at the adaptive path's default 1e-7 some failure times of a
+   sweep's unstable members were 1.2-3.4e-5 s off (:data:`FALLBACK`). Every member of a
+   batch that the fixed-step driver cannot run (sampled control, time series asked for)
+   or that the check cannot verify runs on the adaptive diffrax path (``solver``), the
+   reference the tests compare against. The check cannot verify a discontinuous law (the exact sign,
    ``controller.discontinuous``): at fixed steps the force chatters across the switching
    surface with an energy (ISV) that does not shrink with the step, so :math:`C_h` and
    :math:`C_{2h}` can agree with each other and not with the solution (measured: ISV 100
@@ -77,9 +82,9 @@ and its step-doubling estimate (``error``: the largest
 **Determinism.** The fixed-step driver is elementwise along the batch and runs calls of
 ``lanes`` members per device while every device can be given one, the rest of a pass in
 calls of 8, 64 or ``lanes`` (each padded; every size gives the same numbers bit for bit:
-:func:`_calls`), the adaptive path in calls of its own ``lanes``
-(:func:`~biglide_jax.sim.run_stacked`); which members fall back depends on each member's
-own numbers only. So a member's result is the same bit for bit whatever batch it is in,
+:func:`_calls`), and so is the adaptive fallback (its calls of
+:data:`FALLBACK_LANES`, each lane with its own steps); which members fall back depends on
+each member's own numbers only. So a member's result is the same bit for bit whatever batch it is in,
 the chunking and the number of devices (``tests/test_engine.py``).
 """
 
@@ -94,6 +99,7 @@ from .._errors import ConfigError
 from ._batch import LANES, METRIC_KEYS, batch_devices, run_stacked
 from ._fixedstep import integrate_uniform, start_states
 from ._jit import filter_jit
+from ._lanes import ADAPTIVE_METHODS, integrate_adaptive
 from ._solver import SOLVERS, SolverConfig, method_order
 
 __all__ = ["ADAPTIVE", "DTYPES", "ENGINES", "FAST", "AccuracyContract", "Engine", "as_engine",
@@ -145,6 +151,15 @@ class AccuracyContract:
         return np.array([self.iae_floor] * 2 + [self.isv_floor] * 2)
 
 
+# The fallback's tolerances, one decade below the adaptive path's default: at rtol 1e-7
+# (atol 1e-10) 4 of the 292 failed members of a sweep chunk (256 samples x T1-T4 of
+# `biglide sweep`'s defaults around the benchmark's parameters) had failure times 1.2e-5
+# to 3.4e-5 s from the converged ones (rtol 1e-10), outside the contract's 1e-5 s (so had
+# diffrax's solve at 1e-7: 5 of them, up to 3.8e-5 s); at 1e-8 none, the largest 7.1e-6 s,
+# for 1.2x the time (/work/exp15/lanes_dev.py, lanes_tol.py).
+FALLBACK = SolverConfig(rtol=1e-8, atol=1e-11)
+
+
 @dataclasses.dataclass(frozen=True)
 class Engine:
     """Which engine runs a batch: ``kind`` "fast" (fixed steps under the accuracy
@@ -155,7 +170,8 @@ class Engine:
     member is re-run at half the step before it falls back to the adaptive path;
     ``lanes`` the members per device per call; ``dtype`` "float32" runs the reported
     base-step run in single precision, checked against the float64 ``2h`` run (module
-    doc, 4.).
+    doc, 4.); ``fallback`` the adaptive steps of a member the fixed steps did not verify
+    (module doc, 3.).
     """
 
     kind: str = "fast"
@@ -165,6 +181,7 @@ class Engine:
     lanes: int = 256
     contract: AccuracyContract = AccuracyContract()
     dtype: str = "float64"
+    fallback: SolverConfig = FALLBACK
 
     def __post_init__(self):
         if self.kind not in ENGINES:
@@ -180,6 +197,10 @@ class Engine:
             raise ConfigError(f"lanes = {self.lanes!r} must be a positive integer")
         if self.dtype not in DTYPES:
             raise ConfigError(f"unknown engine dtype {self.dtype!r}; allowed: {', '.join(DTYPES)}")
+        if not (isinstance(self.fallback, SolverConfig) and self.fallback.dt is None
+                and self.fallback.solver in ADAPTIVE_METHODS):
+            raise ConfigError(f"engine fallback {self.fallback!r} must be an adaptive SolverConfig "
+                              f"(dt None) of one of {', '.join(ADAPTIVE_METHODS)}")
         if self.dtype != "float64" and self.kind != "fast":
             raise ConfigError(f"dtype {self.dtype!r} needs the fast engine (--engine fast): the "
                               "adaptive path runs in float64")
@@ -213,6 +234,7 @@ def _start_members(plant, controller, gains, traj, *, start):
 # (``shard_map``) hung XLA's CPU runtime in some of the commands' runs.
 _start_jit = filter_jit(_start_members)
 _pass_jit = filter_jit(integrate_uniform)
+_adaptive_jit = filter_jit(integrate_adaptive)
 
 
 # Lanes of a call below the engine's ``lanes``, for the members of a pass that do not fill
@@ -229,6 +251,13 @@ _CALL_SIZES = (8, 64)
 # tuner's CMA-ES generation (72 runs, calls of 64) went in nine calls of 8, five on one
 # device: 0.51-0.58 s a generation against 0.28-0.31 s in two calls of 64 (row 72).
 _CALL_FLOOR = 40
+# Members per call of the adaptive fallback (_adaptive_pass). A call steps until its
+# slowest lane has stopped, and the fallback's members differ widely in their steps (the
+# 415 of a sweep chunk, 256 samples x T1-T4: 1,017-4,704 at rtol 1e-7, median 1,939), so
+# small calls waste fewer lane-steps; below about 40 lanes a step costs what one of 40
+# does. Those 415 members on two devices (/work/exp15/lanes_dev.py): 0.54-0.57 s in calls
+# of 32, 0.41-0.42 s in 64, 0.95-0.96 s in 128 (diffrax vmapped, 64 lanes: 0.92-1.27 s).
+FALLBACK_LANES = 64
 
 
 def _call_cost(size):
@@ -301,10 +330,23 @@ def _fixed_pass(args, starts, members, controller, method, n_steps, lanes, progr
     outs = _per_device(lambda ctrl, p, g, t, x0, c0, f0: _pass_jit(p, ctrl, g, t, x0, c0, f0, method,
                                                                    np.int32(n_steps), dtype),
                        args + tuple(starts), members, controller, lanes)
-    got = {k: np.concatenate([np.asarray(getattr(o, k))[:m] for m, o in outs]) for k in METRIC_KEYS}
     if progress is not None:
         progress.update(len(members))
-    return got
+    return _gathered(outs)
+
+
+def _gathered(outs):
+    return {k: np.concatenate([np.asarray(getattr(o, k))[:m] for m, o in outs]) for k in METRIC_KEYS}
+
+
+def _adaptive_pass(args, starts, members, controller, fallback: SolverConfig):
+    """The ``members`` from their ``starts`` with adaptive steps of their own
+    (:func:`~biglide_jax.sim._lanes.integrate_adaptive`, the ``fallback`` settings), in
+    calls of :data:`FALLBACK_LANES`."""
+    outs = _per_device(lambda ctrl, p, g, t, x0, c0, f0: _adaptive_jit(
+        p, ctrl, g, t, x0, c0, f0, fallback.solver, fallback.rtol, fallback.atol,
+        fallback.max_steps), args + tuple(starts), members, controller, FALLBACK_LANES)
+    return _gathered(outs)
 
 
 def engine_labels(engine, levels, float32=None) -> list[str]:
@@ -434,12 +476,11 @@ def run_members(plants, controller, gains, trajectories, *, engine="fast",
         pending = pending[refine]
     pending = np.sort(np.concatenate(adaptive + [pending]))
     if pending.size:
-        # In order of their fixed-step failure times: a vmapped adaptive call steps until
-        # its last member has stopped, so members that stop together share calls. (The
-        # order changes no member's numbers: run_stacked's lanes are independent.)
+        # In order of their fixed-step failure times: an adaptive call steps until its
+        # last member has stopped, so members that stop together share calls. (The order
+        # changes no member's numbers: the driver's lanes are independent.)
         pending = pending[np.argsort(out["t_end"][pending], kind="stable")]
-        p, g, t = (_take(a, pending) for a in args)
-        ref = run_stacked(p, controller, g, t, start=start, solver=solver, lanes=lanes)
+        ref = _adaptive_pass(args, starts, pending, controller, eng.fallback)
         for k in METRIC_KEYS:
             out[k][pending] = ref[k]
         out["error"][pending] = np.nan

@@ -37,7 +37,7 @@ from .._rows import rows, stack_rows
 from ._adjoint import ADJOINTS, scan_steps
 from ._batch import vmap_layout, vmap_members
 from ._closedloop import ClosedLoop, Rollout, initial_state, rollout
-from ._crossing import bisect_crossing, hermite, step_back
+from ._crossing import locate_in_step, step_back
 from ._solver import SolverConfig, explicit_tableau
 
 __all__ = ["ADJOINTS", "batch_size", "batched_rollout", "integrate", "integrate_uniform",
@@ -66,24 +66,13 @@ def _rk_step(f, a, b, c, need, t, h, Z):
 
 def _locate_crossings(field, margin, tableau, Z1, t1, h, crossed):
     """The state and time where each ``crossed`` member's margin reached zero, within the
-    step of size ``h`` that ended at ``t1`` in state ``Z1``.
+    step of size ``h`` that ended at ``t1`` in state ``Z1`` (:func:`locate_in_step`).
 
     The driver keeps no history, so the step's start is recovered by one step of the same
-    Runge-Kutta method backwards from ``Z1`` (local error O(h^5)); the crossing is found by
-    bisection on the cubic Hermite interpolant of the step, and the state (criteria
-    included) is taken there, on the failed side of the limit. A member whose recovered
-    start is not inside the limits (a stiff blow-up) keeps the step's end.
+    Runge-Kutta method backwards from ``Z1`` (local error O(h^5)).
     """
-    t0 = t1 - h
     Z0, f0, f1 = step_back(field, tableau, t1, h, Z1)
-
-    def at(theta):
-        return hermite(Z0, f0, Z1, f1, h, theta)
-
-    ok = crossed & (margin(Z0) > 0) & jnp.all(jnp.isfinite(Z0), axis=0)
-
-    hi = bisect_crossing(margin, at, t1)
-    return jnp.where(ok[None, :], at(hi), Z1), jnp.where(ok, t0 + hi * h, t1)
+    return locate_in_step(margin, Z0, f0, Z1, f1, t1, h, crossed)
 
 
 def batch_size(args, axes) -> int:
@@ -212,7 +201,7 @@ class _Loop:
         """The rollout from the loop's final carry: failure times located at the crossing
         of the limit, not at the end of the step (of size ``h_end``) that crossed it."""
         ZT, flags, t_end = carry
-        coef, n_x, n_c = self.coef, self.n_x, self.n_c
+        coef, n_x = self.coef, self.n_x
         crossed = (flags != 0) & ((flags & FLAG_NONFINITE) == 0)
 
         def relocate(ZT, t_end):
@@ -221,11 +210,16 @@ class _Loop:
                                      self.tableau, ZT, t_end, h_end, crossed)
 
         ZT, t_end = jax.lax.cond(jnp.any(crossed), relocate, lambda Z_, t_: (Z_, t_), ZT, t_end)
-        x0 = self.x0
+        return self.result(ZT, flags, t_end, flag0,
+                           jnp.where(flags == 0, solver_flag, 0).astype(jnp.int32))
+
+    def result(self, ZT, flags, t_end, flag0, solver_flag):
+        """The rollout of a loop's final state ``ZT`` (batch-last), its failure bits and
+        times, the start's bits ``flag0`` and the solver's ``solver_flag``."""
+        x0, n_x, n_c = self.x0, self.n_x, self.n_c
         xT = jnp.stack([ZT[i] for i in range(n_x)], axis=-1).astype(x0.dtype)
         cost = jnp.stack([ZT[n_x + n_c + i] for i in range(4)], axis=-1).astype(x0.dtype)
-        flags = (flag0 | flags | self.flags_of(coef, ZT)
-                 | jnp.where(flags == 0, solver_flag, 0).astype(jnp.int32))
+        flags = flag0 | flags | self.flags_of(self.coef, ZT) | solver_flag
         return Rollout(iae=cost[:, :2], isv=cost[:, 2:], failure=flags.astype(jnp.int32),
                        t_end=t_end.astype(x0.dtype), state0=x0, final_state=xT)
 

@@ -1,0 +1,145 @@
+"""The batch-last adaptive driver (the fast engine's fallback), against the converged
+reference: every member within the accuracy contract, its failure bits and time too;
+lanes independent of each other bit for bit; a member out of steps flagged alone."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import numpy as np
+import pytest
+
+import biglide_jax as bj
+from biglide_jax._errors import ConfigError
+from biglide_jax._failure import FLAG_SOLVER
+from biglide_jax.sim._engine import FALLBACK, AccuracyContract, Engine, _start_members
+from biglide_jax.sim._lanes import integrate_adaptive
+
+PARAMS = bj.paper_params()
+P06 = PARAMS.replace(zeta_t=0.6, b_t=bj.calibrate_damping(PARAMS, 0.6))
+TIGHT = bj.SolverConfig(rtol=1e-10, atol=1e-13, max_steps=400000)
+CONTRACT = AccuracyContract()
+T1 = bj.paper_trajectory("T1")
+T3 = bj.paper_trajectory("T3")
+
+_start = eqx.filter_jit(_start_members)
+_adaptive = eqx.filter_jit(integrate_adaptive)
+
+
+def _lanes(plants, ctrl, gains, trajs, start="equilibrium", **settings):
+    args = (bj.stack(plants), ctrl, bj.stack(gains), bj.stack(trajs))
+    x0, c0, f0 = _start(args[0], ctrl, args[2], args[3], start=start)
+    settings = dict(dict(rtol=FALLBACK.rtol, atol=FALLBACK.atol), **settings)
+    out = jax.tree.map(np.asarray, _adaptive(args[0], ctrl, args[2], args[3], x0, c0, f0,
+                                             **settings))
+    return out, args
+
+
+def _assert_meets_contract(out, ref, label):
+    assert np.array_equal(out.failure, ref["failure"]), (label, out.failure, ref["failure"])
+    np.testing.assert_allclose(out.t_end, ref["t_end"], rtol=0, atol=CONTRACT.t_tol, err_msg=label)
+    got = np.concatenate([out.iae, out.isv], axis=1)
+    want = np.concatenate([ref["iae"], ref["isv"]], axis=1)
+    bad = np.abs(got - want) > CONTRACT.rtol * np.abs(want) + CONTRACT.floors()
+    assert not bad.any(), (label, np.argwhere(bad), got[bad], want[bad])
+
+
+@pytest.fixture(scope="module")
+def elastic_batch():
+    """smc-bs on the elastic plant: easy, stiff (a boundary layer of 4,000 1/s), at the
+    pole bound, loaded, and two that fail (the default joint damping ratio 0.3; and a
+    payload past the one the gains can hold)."""
+    ctrl = bj.make_controller("smc-bs", PARAMS)
+    g0 = ctrl.default_gains(10.0, T1.start)
+    stiff = eqx.tree_at(lambda g: (g.gamma, g.eps), g0, (g0.gamma * 0 + 200.0, g0.eps * 0 + 0.05))
+    bound = ctrl.default_gains(float(ctrl.model.omega_r) / 2, T3.start)
+    members = [(bj.ElasticPlant(P06, 0.0), g0, T1), (bj.ElasticPlant(P06, 0.0), stiff, T1),
+               (bj.ElasticPlant(P06, 0.0), bound, T3), (bj.ElasticPlant(P06, 0.816), g0, T1),
+               (bj.ElasticPlant(PARAMS, 0.0), g0, T1), (bj.ElasticPlant(PARAMS, 0.816), g0, T3)]
+    plants, gains, trajs = ([m[i] for m in members] for i in range(3))
+    out, args = _lanes(plants, ctrl, gains, trajs)
+    ref = bj.run_stacked(*args, solver=TIGHT)
+    return out, ref, members
+
+
+def test_the_elastic_batch_meets_the_contract(elastic_batch):
+    out, ref, _ = elastic_batch
+    _assert_meets_contract(out, ref, "smc-bs elastic")
+    # the batch holds both kinds, so the comparison above saw failure times too
+    assert (out.failure[:4] == 0).all() and (out.failure[4:] != 0).all()
+
+
+def test_the_rigid_plant_meets_the_contract():
+    # a computed-torque run whose IAE is at solver-noise level (unloaded), a loaded one,
+    # and a move that leaves the workspace (the failure case of test_failure_time.py)
+    ctrl = bj.make_controller("ctc", PARAMS)
+    g = ctrl.default_gains(10.0, T1.start)
+    move = bj.Quintic((-0.03, 0.035), (0.02, 0.05), 1.0, 2.0)
+    gm = ctrl.default_gains(10.0, move.start)
+    plants = [bj.RigidPlant(PARAMS, 0.0), bj.RigidPlant(PARAMS, 0.816), bj.RigidPlant(PARAMS, 0.2)]
+    out, args = _lanes(plants, ctrl, [g, g, gm], [T1, T1, move], start="rest")
+    ref = bj.run_stacked(*args, start="rest", solver=TIGHT)
+    _assert_meets_contract(out, ref, "ctc rigid")
+
+
+def test_a_failure_is_located_at_the_crossing():
+    # ctc, damping ratio 0.6, dm 0.2, the move (-0.03, 0.035) -> (0.02, 0.05): SciPy and
+    # MuJoCo put the crossing at 0.34348 s (tests/test_failure_time.py)
+    ctrl = bj.make_controller("ctc", PARAMS)
+    move = bj.Quintic((-0.03, 0.035), (0.02, 0.05), 1.0, 2.0)
+    g = ctrl.default_gains(10.0, move.start)
+    out, _ = _lanes([bj.ElasticPlant(P06, 0.2)] * 2, ctrl, [g, g], [move, move], start="rest")
+    assert out.failure[0] == 1
+    assert abs(out.t_end[0] - 0.34348) < 1e-5
+
+
+def test_a_member_does_not_depend_on_its_lane_or_its_call_mates(elastic_batch):
+    # every operation is elementwise along the lanes; the loop runs until the slowest lane
+    # stops, and a stopped lane is frozen: the same member first and last of a call, and
+    # in calls of 6, 7 and 16 lanes, gives the same numbers bit for bit. (Not in a call of
+    # one lane, which XLA compiles to scalar code; the engine pads every call to 8 lanes
+    # or more.)
+    out, _, members = elastic_batch
+    ctrl = bj.make_controller("smc-bs", PARAMS)
+    order = [3, 0, 1, 2, 4, 5, 3]
+    moved, _ = _lanes([members[i][0] for i in order], ctrl, [members[i][1] for i in order],
+                      [members[i][2] for i in order])
+    pick = [1] + [0] * 15
+    alone, _ = _lanes([members[i][0] for i in pick], ctrl, [members[i][1] for i in pick],
+                      [members[i][2] for i in pick])
+    for k in ("iae", "isv", "failure", "t_end"):
+        a, b = np.asarray(getattr(moved, k)), np.asarray(getattr(out, k))
+        np.testing.assert_array_equal(a[0], a[-1], err_msg=k)
+        np.testing.assert_array_equal(a[0], b[3], err_msg=k)
+        np.testing.assert_array_equal(a[2], b[1], err_msg=k)
+        np.testing.assert_array_equal(np.asarray(getattr(alone, k))[0], b[1], err_msg=k)
+
+
+def test_a_member_out_of_steps_is_flagged_alone():
+    # at the fallback's tolerances the stiff member takes about 1,900 steps, the easy one
+    # about 1,300: with a budget between the two only the stiff one is flagged as the
+    # solver's failure, and the easy one's numbers do not change
+    ctrl = bj.make_controller("smc-bs", PARAMS)
+    g0 = ctrl.default_gains(10.0, T1.start)
+    stiff = eqx.tree_at(lambda g: (g.gamma, g.eps), g0, (g0.gamma * 0 + 200.0, g0.eps * 0 + 0.05))
+    plants = [bj.ElasticPlant(P06, 0.0)] * 2
+    full, _ = _lanes(plants, ctrl, [g0, stiff], [T1, T1])
+    short, _ = _lanes(plants, ctrl, [g0, stiff], [T1, T1], max_steps=1600)
+    assert full.failure.tolist() == [0, 0]
+    assert short.failure[0] == 0 and short.failure[1] & FLAG_SOLVER
+    np.testing.assert_array_equal(short.iae[0], full.iae[0])
+    assert short.t_end[1] < full.t_end[1]
+
+
+def test_a_method_without_an_embedded_pair_is_refused():
+    ctrl = bj.make_controller("ctc", PARAMS)
+    g = ctrl.default_gains(10.0, T1.start)
+    with pytest.raises(ConfigError, match="rk4"):
+        _lanes([bj.RigidPlant(PARAMS, 0.0)], ctrl, [g], [T1], method="rk4")
+
+
+@pytest.mark.parametrize("fallback", [bj.SolverConfig(dt=1e-3), bj.SolverConfig(solver="dopri8"),
+                                      "tsit5"])
+def test_an_engine_fallback_that_is_not_adaptive_is_refused(fallback):
+    with pytest.raises(ConfigError, match="fallback"):
+        Engine(fallback=fallback)
