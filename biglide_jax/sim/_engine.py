@@ -405,7 +405,9 @@ def run_members(plants, controller, gains, trajectories, *, engine="fast",
                 solver: SolverConfig = SolverConfig(), n_save: int = 0, lanes: int = LANES,
                 progress=None) -> dict:
     """Run stacked members on ``engine`` (module doc); ``solver`` and ``lanes`` are the
-    adaptive path's (its settings and members per device per call).
+    adaptive diffrax path's (its settings and members per device per call: the
+    ``"adaptive"`` engine, sampled control, time series, a discontinuous law), the
+    fallback of the fast engine's unverified members is ``engine.fallback``.
 
     Returns numpy arrays keyed ``iae``, ``isv``, ``failure``, ``t_end``, ``engine`` and
     ``error`` (and the time series of :func:`~biglide_jax.sim.run_stacked` when
