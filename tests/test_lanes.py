@@ -116,15 +116,15 @@ def test_a_member_does_not_depend_on_its_lane_or_its_call_mates(elastic_batch):
 
 
 def test_a_member_out_of_steps_is_flagged_alone():
-    # at the fallback's tolerances the stiff member takes about 1,900 steps, the easy one
-    # about 1,300: with a budget between the two only the stiff one is flagged as the
+    # at the fallback's tolerances the stiff member takes about 2,900 steps, the easy one
+    # about 1,900: with a budget between the two only the stiff one is flagged as the
     # solver's failure, and the easy one's numbers do not change
     ctrl = bj.make_controller("smc-bs", PARAMS)
     g0 = ctrl.default_gains(10.0, T1.start)
     stiff = eqx.tree_at(lambda g: (g.gamma, g.eps), g0, (g0.gamma * 0 + 200.0, g0.eps * 0 + 0.05))
     plants = [bj.ElasticPlant(P06, 0.0)] * 2
     full, _ = _lanes(plants, ctrl, [g0, stiff], [T1, T1])
-    short, _ = _lanes(plants, ctrl, [g0, stiff], [T1, T1], max_steps=1600)
+    short, _ = _lanes(plants, ctrl, [g0, stiff], [T1, T1], max_steps=2400)
     assert full.failure.tolist() == [0, 0]
     assert short.failure[0] == 0 and short.failure[1] & FLAG_SOLVER
     np.testing.assert_array_equal(short.iae[0], full.iae[0])
@@ -143,3 +143,20 @@ def test_a_method_without_an_embedded_pair_is_refused():
 def test_an_engine_fallback_that_is_not_adaptive_is_refused(fallback):
     with pytest.raises(ConfigError, match="fallback"):
         Engine(fallback=fallback)
+
+
+def test_a_sweep_run_past_two_limits_in_its_last_step_reports_the_first():
+    # sample 1429 of `biglide sweep`'s defaults around these parameters, on T4, with the
+    # fallback at rtol 1e-8: its last step ends past the low singularity and the stroke;
+    # the converged solve (rtol 1e-10) crosses the low singularity at 1.20921143 s, and
+    # the stroke after it
+    from biglide_jax.studies._sweep import SweepTask, load_config, sweep_chunk
+
+    engine = Engine(fallback=bj.SolverConfig(rtol=1e-8, atol=1e-11))
+    task = SweepTask(controller="smc-bs", gains={}, seed=0, cfg=load_config(), params=P06,
+                     sign="tanh", engine=engine)
+    frame = sweep_chunk(task, 1429, 1430)
+    t4 = list(frame["trajectory"]).index("T4")
+    assert frame["engine"][t4] == "adaptive"
+    assert frame["failure"][t4] == "low_singularity"
+    assert abs(frame["t_end"][t4] - 1.20921143) < 1e-5

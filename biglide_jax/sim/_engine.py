@@ -50,8 +50,9 @@ same arrays as :func:`~biglide_jax.sim.run_stacked`, the adaptive diffrax path, 
    (:func:`~biglide_jax.sim._lanes.integrate_adaptive`: Tsit5 with diffrax's error
    control, every member its own step size, on the fixed-step driver's batch-last
    layout and field, from the same start states) at ``engine.fallback``'s tolerances,
-   rtol 1e-8 and atol 1e-11: at the adaptive path's default 1e-7 some failure times of a
-   sweep's unstable members were 1.2-3.4e-5 s off (:data:`FALLBACK`). Every member of a
+   rtol 1e-9 and atol 1e-12: at the adaptive path's default 1e-7 some failure times of a
+   sweep's unstable members were up to 1.2e-4 s off, at 1e-8 up to 1.1e-5 s
+   (:data:`FALLBACK`). Every member of a
    batch that the fixed-step driver cannot run (sampled control, time series asked for)
    or that the check cannot verify runs on the adaptive diffrax path (``solver``), the
    reference the tests compare against. The check cannot verify a discontinuous law (the exact sign,
@@ -151,13 +152,17 @@ class AccuracyContract:
         return np.array([self.iae_floor] * 2 + [self.isv_floor] * 2)
 
 
-# The fallback's tolerances, one decade below the adaptive path's default: at rtol 1e-7
-# (atol 1e-10) 4 of the 292 failed members of a sweep chunk (256 samples x T1-T4 of
-# `biglide sweep`'s defaults around the benchmark's parameters) had failure times 1.2e-5
-# to 3.4e-5 s from the converged ones (rtol 1e-10), outside the contract's 1e-5 s (so had
-# diffrax's solve at 1e-7: 5 of them, up to 3.8e-5 s); at 1e-8 none, the largest 7.1e-6 s,
-# for 1.2x the time (/work/exp15/lanes_dev.py, lanes_tol.py).
-FALLBACK = SolverConfig(rtol=1e-8, atol=1e-11)
+# The fallback's tolerances, two decades below the adaptive path's default. Measured on
+# the fallback members of three sweep chunks (256 samples x T1-T4 of `biglide sweep`'s
+# defaults around the benchmark's parameters; 1,284 runs, most of them failed at both
+# fixed steps), against the converged solve (rtol 1e-10): at rtol 1e-7 (atol 1e-10) this
+# driver left 4 failure times of the first chunk outside the contract's 1e-5 s (up to
+# 3.4e-5 s), diffrax's vmapped solve 5, 5 and 8 in the three (up to 1.2e-4 s, and one
+# criterion at 1.6 times its tolerance); at 1e-8 (1e-11) 0, 0 and 2 (1.12e-5 s); at 1e-9
+# (1e-12) none, the largest 2.2e-6 s. At 1e-9 this driver took 1.22-1.38 s for the 409
+# runs of the third chunk, diffrax at 1e-7 1.13-1.19 s and at 1e-9 2.10-2.50 s
+# (/work/exp15/chk*.py; BENCHMARKS.md, log row 75).
+FALLBACK = SolverConfig(rtol=1e-9, atol=1e-12)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -164,5 +164,13 @@ def integrate_adaptive(plant, controller, gains, trajectory, x0, c0, flag0, meth
                               carry["hs"], crossed)
 
     ZT, t_end = jax.lax.cond(jnp.any(crossed), relocate, lambda Z_, t_: (Z_, t_), ZT, t_end)
+    # A located member reports the limit it reached first, as diffrax's solve does
+    # (_closedloop._finish), not every limit past at the end of the step: a long step can
+    # end past two (a low singularity and the stroke, 1 of 460 runs of a sweep chunk).
+    Zs = carry["Zs"]
+    located = crossed & (margin(Zs) > 0) & jnp.all(jnp.isfinite(Zs), axis=0)
+    x_at = rows(ZT)[:lp.n_x]
+    flags = jnp.where(located, plant.flags(coef["plant"], x_at)
+                      | plant.nearest_limit(coef["plant"], x_at), flags)
     return lp.result(ZT, flags, t_end, flag0,
                      jnp.where(carry["solver"], FLAG_SOLVER, 0).astype(jnp.int32))
