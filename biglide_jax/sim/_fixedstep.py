@@ -44,24 +44,40 @@ __all__ = ["ADJOINTS", "batch_size", "batched_rollout", "integrate", "integrate_
            "normalise_axes", "start_states"]
 
 
-def _rk_step(f, a, b, c, need, t, h, Z):
-    """One explicit Runge-Kutta step of ``dZ/dt = f(t, Z)`` with the tableau (a, b, c)."""
+def _rk_stages(f, a, c, need, t, h, Z, first=None):
+    """The stage derivatives of one explicit Runge-Kutta step of ``dZ/dt = f(t, Z)`` from
+    ``(t, Z)`` (None for a stage not ``need``-ed); ``first``: ``f(t, Z)`` when known (the
+    last stage of the step before, for a first-same-as-last pair). ``h`` a number, or one
+    per member (a ``(B,)`` row: the adaptive driver's lanes)."""
     ks = []
-    for i in range(len(b)):
+    for i in range(len(need)):
         if not need[i]:
             ks.append(None)
+            continue
+        if i == 0 and first is not None:
+            ks.append(first)
             continue
         zi = Z
         for j in range(i):
             if a[i - 1][j] != 0.0:
                 zi = zi + (h * a[i - 1][j]) * ks[j]
         ks.append(f(t + c[i] * h, zi))
+    return ks
+
+
+def _rk_combine(Z, h, w, ks):
+    """``Z + h * sum_i w_i k_i`` over the weights ``w`` that are not zero."""
     inc = None
-    for i in range(len(b)):
-        if b[i] != 0.0:
-            term = b[i] * ks[i]
+    for i in range(len(w)):
+        if w[i] != 0.0:
+            term = w[i] * ks[i]
             inc = term if inc is None else inc + term
     return Z + h * inc
+
+
+def _rk_step(f, a, b, c, need, t, h, Z):
+    """One explicit Runge-Kutta step of ``dZ/dt = f(t, Z)`` with the tableau (a, b, c)."""
+    return _rk_combine(Z, h, b, _rk_stages(f, a, c, need, t, h, Z))
 
 
 def _locate_crossings(field, margin, tableau, Z1, t1, h, crossed):

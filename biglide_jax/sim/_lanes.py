@@ -43,7 +43,7 @@ from .._errors import ConfigError
 from .._failure import FLAG_NONFINITE, FLAG_SOLVER
 from .._rows import rows
 from ._crossing import locate_in_step
-from ._fixedstep import _Loop
+from ._fixedstep import _Loop, _rk_combine, _rk_stages
 from ._solver import SOLVERS, explicit_tableau, method_order
 
 __all__ = ["ADAPTIVE_METHODS", "integrate_adaptive"]
@@ -56,16 +56,16 @@ _H_FLOOR = 1e-12
 
 
 def _embedded(method):
-    """``(a, b, b_error, c)`` of an embedded pair with the first-same-as-last property."""
+    """``(a, b, b_error, c, needed stages)`` of an embedded pair with the first-same-as-last property."""
     tab = SOLVERS[method]().tableau
-    a, b, c, _ = explicit_tableau(method)
+    a, b, c, need = explicit_tableau(method)
     b_err = [float(v) for v in np.asarray(tab.b_error)]
     fsal = (len(a) == len(b) - 1 and np.allclose(a[-1], b[:-1]) and b[-1] == 0.0
-            and c[-1] == 1.0)
+            and c[-1] == 1.0 and not need[-1])
     if not fsal or not any(b_err):
         raise ConfigError(f"method {method!r} has no first-same-as-last embedded pair; "
                           f"allowed: {', '.join(ADAPTIVE_METHODS)}")
-    return a, b, b_err, c
+    return a, b, b_err, c, need
 
 
 ADAPTIVE_METHODS = ("tsit5", "dopri5")
@@ -80,7 +80,7 @@ def integrate_adaptive(plant, controller, gains, trajectory, x0, c0, flag0, meth
     if method not in ADAPTIVE_METHODS:
         raise ConfigError(f"unknown adaptive method {method!r} for the batch-last driver; "
                           f"allowed: {', '.join(ADAPTIVE_METHODS)}")
-    a, b, b_err, c = _embedded(method)
+    a, b, b_err, c, need = _embedded(method)
     exponent = 1.0 / (method_order(method) + 1)
     lp = _Loop(plant, controller, gains, trajectory, x0, c0, None, None)
     coef, ftype = lp.coef, lp.ftype
@@ -90,26 +90,12 @@ def integrate_adaptive(plant, controller, gains, trajectory, x0, c0, flag0, meth
     f = lambda t, Z: lp.field(coef, t, Z)
 
     def step(t, h, Z, K1):
-        """One step of the pair from ``(t, Z)`` (``K1 = f(t, Z)``): the candidate end, its
-        derivative (the last stage) and the error estimate."""
-        ks = [K1]
-        for i in range(1, len(b)):
-            zi = Z
-            for j in range(i):
-                if a[i - 1][j] != 0.0:
-                    zi = zi + (h * a[i - 1][j])[None, :] * ks[j]
-            ks.append(f(t + c[i] * h, zi))
-        # The last stage's argument is the candidate end (first same as last).
-        Z1 = Z
-        for j in range(len(b) - 1):
-            if b[j] != 0.0:
-                Z1 = Z1 + (h * b[j])[None, :] * ks[j]
-        err = None
-        for j, w in enumerate(b_err):
-            if w != 0.0:
-                term = w * ks[j]
-                err = term if err is None else err + term
-        return Z1, ks[-1], h[None, :] * err
+        """One step of the pair from ``(t, Z)`` (``K1 = f(t, Z)``): the candidate end, the
+        field there (the next step's first stage) and the error estimate."""
+        ks = _rk_stages(f, a, c, need, t, h, Z, first=K1)
+        Z1 = _rk_combine(Z, h, b, ks)
+        ks[-1] = f(t + h, Z1)
+        return Z1, ks[-1], h * _rk_combine(0.0, 1.0, b_err, ks)
 
     def cond(carry):
         return jnp.any(carry["active"])
