@@ -96,7 +96,8 @@ def test_a_failure_is_located_at_the_crossing():
 def test_a_member_does_not_depend_on_its_lane_or_its_call_mates(elastic_batch):
     # every operation is elementwise along the lanes; the loop runs until the slowest lane
     # stops, and a stopped lane is frozen: the same member first and last of a call, and
-    # in calls of 6, 7 and 16 lanes, gives the same numbers bit for bit. (Not in a call of
+    # in calls of 6, 7 and 16 lanes, and queued on 2 lanes, gives the same numbers bit for
+    # bit. (Not in a call of
     # one lane, which XLA compiles to scalar code; the engine pads every call to 8 lanes
     # or more.)
     out, _, members = elastic_batch
@@ -104,6 +105,9 @@ def test_a_member_does_not_depend_on_its_lane_or_its_call_mates(elastic_batch):
     order = [3, 0, 1, 2, 4, 5, 3]
     moved, _ = _lanes([members[i][0] for i in order], ctrl, [members[i][1] for i in order],
                       [members[i][2] for i in order])
+    # and on 2 lanes, each taking the next member of the queue when its own stops
+    queued, _ = _lanes([members[i][0] for i in order], ctrl, [members[i][1] for i in order],
+                       [members[i][2] for i in order], lanes=2)
     pick = [1] + [0] * 15
     alone, _ = _lanes([members[i][0] for i in pick], ctrl, [members[i][1] for i in pick],
                       [members[i][2] for i in pick])
@@ -113,6 +117,7 @@ def test_a_member_does_not_depend_on_its_lane_or_its_call_mates(elastic_batch):
         np.testing.assert_array_equal(a[0], b[3], err_msg=k)
         np.testing.assert_array_equal(a[2], b[1], err_msg=k)
         np.testing.assert_array_equal(np.asarray(getattr(alone, k))[0], b[1], err_msg=k)
+        np.testing.assert_array_equal(np.asarray(getattr(queued, k)), a, err_msg=k)
 
 
 def test_a_member_out_of_steps_is_flagged_alone():
@@ -160,3 +165,14 @@ def test_a_sweep_run_past_two_limits_in_its_last_step_reports_the_first():
     assert frame["engine"][t4] == "adaptive"
     assert frame["failure"][t4] == "low_singularity"
     assert abs(frame["t_end"][t4] - 1.20921143) < 1e-5
+
+
+def test_members_past_the_count_are_not_run(elastic_batch):
+    # a call's padding (copies of its first member) is never taken from the queue
+    out, _, members = elastic_batch
+    ctrl = bj.make_controller("smc-bs", PARAMS)
+    part, _ = _lanes([m[0] for m in members], ctrl, [m[1] for m in members],
+                     [m[2] for m in members], count=3, lanes=2)
+    for k in ("iae", "isv", "failure", "t_end"):
+        np.testing.assert_array_equal(np.asarray(getattr(part, k))[:3], np.asarray(getattr(out, k))[:3])
+        assert not np.asarray(getattr(part, k))[3:].any()

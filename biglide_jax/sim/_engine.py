@@ -83,8 +83,9 @@ and its step-doubling estimate (``error``: the largest
 **Determinism.** The fixed-step driver is elementwise along the batch and runs calls of
 ``lanes`` members per device while every device can be given one, the rest of a pass in
 calls of 8, 64 or ``lanes`` (each padded; every size gives the same numbers bit for bit:
-:func:`_calls`), and so is the adaptive fallback (its calls of
-:data:`FALLBACK_LANES`, each lane with its own steps); which members fall back depends on
+:func:`_calls`), and so is the adaptive fallback (queues of at most
+:data:`FALLBACK_QUEUE` members on :data:`FALLBACK_LANES` lanes, each lane with its own
+steps and members: :func:`_fallback_calls`); which members fall back depends on
 each member's own numbers only. So a member's result is the same bit for bit whatever batch it is in,
 the chunking and the number of devices (``tests/test_engine.py``).
 """
@@ -256,13 +257,17 @@ _CALL_SIZES = (8, 64)
 # tuner's CMA-ES generation (72 runs, calls of 64) went in nine calls of 8, five on one
 # device: 0.51-0.58 s a generation against 0.28-0.31 s in two calls of 64 (row 72).
 _CALL_FLOOR = 40
-# Members per call of the adaptive fallback (_adaptive_pass). A call steps until its
-# slowest lane has stopped, and the fallback's members differ widely in their steps (the
-# 415 of a sweep chunk, 256 samples x T1-T4: 1,017-4,704 at rtol 1e-7, median 1,939), so
-# small calls waste fewer lane-steps; below about 40 lanes a step costs what one of 40
-# does. Those 415 members on two devices (/work/exp15/lanes_dev.py): 0.54-0.57 s in calls
-# of 32, 0.41-0.42 s in 64, 0.95-0.96 s in 128 (diffrax vmapped, 64 lanes: 0.92-1.27 s).
+# The adaptive fallback's calls (_adaptive_pass): queues of at most FALLBACK_QUEUE members
+# on FALLBACK_LANES lanes, a lane taking the next member of its queue when its own has
+# stopped. The fallback's members differ widely in their steps (the 415 of a sweep chunk,
+# 256 samples x T1-T4: 1,017-4,704 at rtol 1e-7, median 1,939), and without the queue a
+# call stepped until its slowest lane had stopped: calls of 64 sorted by failure time kept
+# 60 % of their lane-steps busy (/work/exp15/lanes_steps.py). Those 415 members on two
+# devices, one call of 64 lanes per 64 members (lanes_dev.py): 0.54-0.57 s in calls of 32,
+# 0.41-0.42 s in 64, 0.95-0.96 s in 128 (diffrax vmapped, 64 lanes: 0.92-1.27 s); below
+# about 40 lanes a step costs what one of 40 does (_CALL_FLOOR). BENCHMARKS.md, log row 75.
 FALLBACK_LANES = 64
+FALLBACK_QUEUE = 256
 
 
 def _call_cost(size):
@@ -344,13 +349,37 @@ def _gathered(outs):
     return {k: np.concatenate([np.asarray(getattr(o, k))[:m] for m, o in outs]) for k in METRIC_KEYS}
 
 
+def _fallback_calls(count):
+    """The calls of the adaptive fallback for ``count`` members, ``[(first, end, members
+    of the call, lanes, device)]``: the members split evenly over calls of at most
+    :data:`FALLBACK_QUEUE` (at least one per device), each with :data:`FALLBACK_LANES`
+    lanes; calls of 8 where every call holds at most 8."""
+    devices = batch_devices()
+    nd = len(devices)
+    if count <= 8 * nd:
+        size, lanes, n_calls = 8, 8, _ceil(count, 8)
+    else:
+        size, lanes = FALLBACK_QUEUE, FALLBACK_LANES
+        n_calls = _ceil(max(nd, _ceil(count, size)), nd) * nd
+    ends = [round(count * (i + 1) / n_calls) for i in range(n_calls)]
+    firsts = [0] + ends[:-1]
+    return [(a, b, size, lanes, devices[i % nd])
+            for i, (a, b) in enumerate(zip(firsts, ends)) if b > a]
+
+
 def _adaptive_pass(args, starts, members, controller, fallback: SolverConfig):
-    """The ``members`` from their ``starts`` with adaptive steps of their own
+    """The ``members`` (indices) from their ``starts`` with adaptive steps of their own
     (:func:`~biglide_jax.sim._lanes.integrate_adaptive`, the ``fallback`` settings), in
-    calls of :data:`FALLBACK_LANES`."""
-    outs = _per_device(lambda ctrl, p, g, t, x0, c0, f0: _adaptive_jit(
-        p, ctrl, g, t, x0, c0, f0, fallback.solver, fallback.rtol, fallback.atol,
-        fallback.max_steps), args + tuple(starts), members, controller, FALLBACK_LANES)
+    the calls of :func:`_fallback_calls` (each padded with copies of its first member,
+    which its queue never runs), dispatched before any result is read."""
+    arrays, local_ctrl, outs = args + tuple(starts), {}, []
+    for a, b, size, lanes, dev in _fallback_calls(len(members)):
+        idx = _padded(members, a, b, size)
+        ctrl = local_ctrl.setdefault(dev, jax.device_put(controller, dev))
+        p, g, t, x0, c0, f0 = (jax.device_put(_take(x, idx), dev) for x in arrays)
+        outs.append((b - a, _adaptive_jit(
+            p, ctrl, g, t, x0, c0, f0, np.int32(b - a), fallback.solver, fallback.rtol,
+            fallback.atol, fallback.max_steps, lanes)))
     return _gathered(outs)
 
 

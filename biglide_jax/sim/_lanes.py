@@ -19,8 +19,16 @@ step of each member (lane) chosen as diffrax's adaptive solve chooses it:
   (accepted and rejected) without reaching it is flagged as the solver's failure.
 
 The differences from diffrax are in where the work goes, not in the method: each lane
-carries its own time and step (``(B,)`` rows), a rejected step costs its lane one
-iteration while the others advance, and the loop ends when the last lane has stopped.
+carries its own time and step (``(L,)`` rows), a rejected step costs its lane one
+iteration while the others advance, and the members wait in a **queue**: a call of
+``N`` members runs on ``L <= N`` lanes, and once an eighth of the lanes have stopped each
+of them records its member's result and takes the next member (its plant, gains,
+reference and start state gathered, its constants prepared, its first stage evaluated),
+so the lanes stay busy until the queue is empty. The fallback's runs take from 1,000 to
+4,700 steps; without the queue a call of 64 ran until its slowest had stopped and kept
+60 % of its lane-steps busy (BENCHMARKS.md, log row 75). Every member goes through the
+same refill, from the first (every lane starts empty), so the same compiled arithmetic
+computes every member.
 Vmapped, diffrax's solve lays the state out ``(B, n)`` and runs its controller, event
 and bookkeeping per member (BENCHMARKS.md, log rows 46-47); here every kernel is a
 vectorised loop over the lanes. A failure is checked after every accepted step (as the
@@ -30,11 +38,13 @@ its two ends, whose states and derivatives the loop keeps (:func:`locate_in_step
 The results are not diffrax's bit for bit (the arithmetic is grouped differently, which
 moves the step sequence by rounding); they are held to the same reference, the adaptive
 solve at rtol 1e-10 (``tests/test_lanes.py``). Every operation is elementwise along the
-batch, so a member's numbers do not depend on the other lanes of its call.
+batch, and a stopped lane is frozen until it is refilled, so a member's numbers do not
+depend on the other members of its call, its lane or when it left the queue.
 """
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -43,6 +53,7 @@ from .._errors import ConfigError
 from .._failure import FLAG_NONFINITE, FLAG_SOLVER
 from .._rows import rows
 from ._crossing import locate_in_step
+from ._closedloop import Rollout
 from ._fixedstep import _Loop, _rk_combine, _rk_stages
 from ._solver import SOLVERS, explicit_tableau, method_order
 
@@ -53,6 +64,13 @@ _SAFETY, _FACTOR_MIN, _FACTOR_MAX = 0.9, 0.2, 10.0
 _FIRST_STEP = 1e-3  # s, as rollout's dt0
 # A step this far below the horizon's rounding cannot advance its lane's time.
 _H_FLOOR = 1e-12
+# Lanes are refilled once this share of them has stopped (or none runs any more): each
+# refill locates, records and loads for all its lanes at once, and a refill per stopped
+# member cost about what the idle lanes had (on a sweep chunk's 415 fallback runs,
+# queues of 256 on 64 lanes against calls of 64 without a queue: at every stop 1.59-1.78 s
+# against 1.51-1.64 s; at an eighth 1.05-1.54 s against 1.56-1.86 s, CPU time 2.08-2.75 s
+# against 3.08-3.63 s; /work/exp15/qtest*.py).
+_REFILL_AT = 0.125
 
 
 def _embedded(method):
@@ -71,25 +89,52 @@ def _embedded(method):
 ADAPTIVE_METHODS = ("tsit5", "dopri5")
 
 
-def integrate_adaptive(plant, controller, gains, trajectory, x0, c0, flag0, method="tsit5",
-                       rtol=1e-7, atol=1e-10, max_steps=20000):
-    """The members of a batch (stacked, as for :func:`~._fixedstep.integrate_uniform`)
-    from their start states ``(x0, c0, flag0)``, each with its own adaptive steps (module
-    doc), float64; forward only. Returns a :class:`~biglide_jax.Rollout` of arrays with a
-    leading batch axis."""
+def _take(tree, m):
+    """Members ``m`` of stacked pytrees (every array leaf with a leading member axis)."""
+    return jax.tree.map(lambda v: v[m] if eqx.is_array(v) else v, tree)
+
+
+def _select(mask, new, old, batch_last):
+    """``new`` where ``mask`` (one per lane), else ``old``, leaf by leaf: member pytrees
+    have the lane axis first, prepared constants last (or none: a constant of every
+    member alike, kept)."""
+    def one(n, o):
+        if not eqx.is_array(o) or o.ndim == 0:
+            return o
+        if batch_last:
+            return jnp.where(mask, n, o)
+        return jnp.where(mask.reshape(mask.shape + (1,) * (o.ndim - 1)), n, o)
+    return jax.tree.map(one, new, old)
+
+
+def integrate_adaptive(plant, controller, gains, trajectory, x0, c0, flag0, count=None,
+                       method="tsit5", rtol=1e-7, atol=1e-10, max_steps=20000, lanes=None):
+    """The first ``count`` (default: all; may be traced) of ``N`` stacked members (as for
+    :func:`~._fixedstep.integrate_uniform`) from their start states ``(x0, c0, flag0)``,
+    each with its own adaptive steps (module doc), on ``lanes`` lanes (default ``N``):
+    a lane whose member has stopped takes the next one, so a call keeps its lanes busy
+    until the queue is empty. Float64; forward only. Returns a
+    :class:`~biglide_jax.Rollout` of ``N`` members (those past ``count`` are zeros)."""
     if method not in ADAPTIVE_METHODS:
         raise ConfigError(f"unknown adaptive method {method!r} for the batch-last driver; "
                           f"allowed: {', '.join(ADAPTIVE_METHODS)}")
     a, b, b_err, c, need = _embedded(method)
     exponent = 1.0 / (method_order(method) + 1)
-    lp = _Loop(plant, controller, gains, trajectory, x0, c0, None, None)
-    coef, ftype = lp.coef, lp.ftype
-    T = jnp.asarray(float(trajectory.horizon), ftype)
-    Z0 = lp.Z0
-    B = Z0.shape[1]
-    f = lambda t, Z: lp.field(coef, t, Z)
+    N = int(x0.shape[0])
+    L = N if lanes is None else min(int(lanes), N)
+    count = jnp.asarray(N if count is None else count, jnp.int32)
+    queue = dict(plant=plant, gains=gains, trajectory=trajectory, x0=x0, c0=c0)
+    T = float(trajectory.horizon)
 
-    def step(t, h, Z, K1):
+    def loop_of(lane):
+        return _Loop(lane["plant"], controller, lane["gains"], lane["trajectory"], lane["x0"],
+                     lane["c0"], None, None)
+
+    def field(lane, coef):
+        lp = loop_of(lane)  # (its own constants and start state, unused here, are dropped)
+        return lambda t, Z: lp.field(coef, t, Z)
+
+    def step(f, t, h, Z, K1):
         """One step of the pair from ``(t, Z)`` (``K1 = f(t, Z)``): the candidate end, the
         field there (the next step's first stage) and the error estimate."""
         ks = _rk_stages(f, a, c, need, t, h, Z, first=K1)
@@ -97,14 +142,12 @@ def integrate_adaptive(plant, controller, gains, trajectory, x0, c0, flag0, meth
         ks[-1] = f(t + h, Z1)
         return Z1, ks[-1], h * _rk_combine(0.0, 1.0, b_err, ks)
 
-    def cond(carry):
-        return jnp.any(carry["active"])
-
-    def body(carry):
-        t, h, Z, K1, active = carry["t"], carry["h"], carry["Z"], carry["K1"], carry["active"]
+    def advance(s):
+        t, h, Z, K1, active = s["t"], s["h"], s["Z"], s["K1"], s["active"]
+        lp = loop_of(s["lane"])
         h_try = jnp.minimum(h, T - t)
         last = h_try >= T - t
-        Z1, K7, err = step(t, h_try, Z, K1)
+        Z1, K7, err = step(field(s["lane"], s["coef"]), t, h_try, Z, K1)
         finite = jnp.all(jnp.isfinite(Z1), axis=0) & jnp.all(jnp.isfinite(err), axis=0)
         scale = atol + rtol * jnp.maximum(jnp.abs(Z), jnp.abs(jnp.where(finite[None, :], Z1, Z)))
         e = jnp.sqrt(jnp.mean(jnp.square(err / scale), axis=0))
@@ -116,47 +159,98 @@ def integrate_adaptive(plant, controller, gains, trajectory, x0, c0, flag0, meth
                           jnp.where(accept, _FACTOR_MAX, _SAFETY))
         factor = jnp.where(finite, factor, _FACTOR_MIN)
         t_new = jnp.where(accept, jnp.where(last, T, t + h_try), t)
-        flags = carry["flags"]
-        new_flags = jnp.where(accept, lp.flags_of(coef, Z1), flags)
+        new_flags = jnp.where(accept, lp.flags_of(s["coef"], Z1), s["flags"])
         failed_now = accept & (new_flags != 0)
-        steps = carry["steps"] + active.astype(jnp.int32)
+        steps = s["steps"] + active.astype(jnp.int32)
         h_new = jnp.where(active, h_try * factor, h)
         stuck = active & ~accept & (h_new < _H_FLOOR * T)
         out_of_steps = active & ~failed_now & (t_new < T) & (steps >= max_steps)
-        solver = carry["solver"] | stuck | out_of_steps
+        solver = s["solver"] | stuck | out_of_steps
+        still = active & ~failed_now & (t_new < T) & ~solver
         keep = accept[None, :]
+        return dict(s, t=t_new, h=h_new,
+                    Z=jnp.where(keep, Z1, Z), K1=jnp.where(keep, K7, K1),
+                    # the start of the last accepted step, for locating a crossing in it
+                    Zs=jnp.where(keep, Z, s["Zs"]), Ks=jnp.where(keep, K1, s["Ks"]),
+                    hs=jnp.where(accept, h_try, s["hs"]),
+                    flags=new_flags, solver=solver, steps=steps,
+                    active=still, done=s["done"] | (active & ~still))
+
+    def refill(s):
+        """Record the lanes whose member stopped (its failure located in its last step) and
+        give each the next member of the queue."""
+        lane, coef, done, m = s["lane"], s["coef"], s["done"], s["member"]
+        lp = loop_of(lane)
+        flags, Z, t = s["flags"], s["Z"], s["t"]
+        crossed = done & (flags != 0) & ((flags & FLAG_NONFINITE) == 0)
+        margin = lambda Z_: lane["plant"].margin(coef["plant"], rows(Z_)[:lp.n_x])
+        ZT, tT = jax.lax.cond(
+            jnp.any(crossed),
+            lambda: locate_in_step(margin, s["Zs"], s["Ks"], Z, s["K1"], t, s["hs"], crossed),
+            lambda: (Z, t))
+        # A located member reports the limit it reached first, as diffrax's solve does
+        # (_closedloop._finish), not every limit past at the end of the step: a long step
+        # can end past two (a low singularity and the stroke, 1 of 460 runs of a sweep
+        # chunk).
+        Zs = s["Zs"]
+        located = crossed & (margin(Zs) > 0) & jnp.all(jnp.isfinite(Zs), axis=0)
+        x_at = rows(ZT)[:lp.n_x]
+        flags = jnp.where(located, lane["plant"].flags(coef["plant"], x_at)
+                          | lane["plant"].nearest_limit(coef["plant"], x_at), flags)
+        flags = (flags | lp.flags_of(coef, ZT)
+                 | jnp.where(s["solver"], FLAG_SOLVER, 0)).astype(jnp.int32)
+        slot = jnp.where(done & (m < N), m, N)  # N: the slot of no member
+        out = dict(Z=s["out"]["Z"].at[:, slot].set(ZT), flags=s["out"]["flags"].at[slot].set(flags),
+                   t=s["out"]["t"].at[slot].set(tT))
+
+        nxt = (s["next"] + jnp.cumsum(done.astype(jnp.int32)) - 1).astype(jnp.int32)
+        load = done & (nxt < count)
+        new_lane = _take(queue, jnp.minimum(nxt, N - 1))
+        lane = _select(load, new_lane, lane, batch_last=False)
+        lp_new = loop_of(lane)
+        coef = _select(load, lp_new.coef, coef, batch_last=True)
+        Z = jnp.where(load[None, :], lp_new.Z0, Z)
+        K1 = jnp.where(load[None, :], lp_new.field(coef, jnp.zeros((L,), Z.dtype), Z), s["K1"])
+        zero = jnp.zeros((L,), Z.dtype)
         return dict(
-            t=t_new, h=h_new,
-            Z=jnp.where(keep, Z1, Z), K1=jnp.where(keep, K7, K1),
-            # the start of the last accepted step, for locating a crossing inside it
-            Zs=jnp.where(keep, Z, carry["Zs"]), Ks=jnp.where(keep, K1, carry["Ks"]),
-            hs=jnp.where(accept, h_try, carry["hs"]),
-            flags=new_flags, solver=solver, steps=steps,
-            active=active & ~failed_now & (t_new < T) & ~solver)
+            s, lane=lane, coef=coef, member=jnp.where(done, jnp.where(load, nxt, N), m),
+            next=(s["next"] + jnp.sum(load.astype(jnp.int32))).astype(jnp.int32), out=out,
+            t=jnp.where(load, zero, t), h=jnp.where(load, _FIRST_STEP, s["h"]), Z=Z, K1=K1,
+            Zs=jnp.where(load[None, :], Z, Zs), Ks=jnp.where(load[None, :], K1, s["Ks"]),
+            hs=jnp.where(load, zero, s["hs"]), flags=jnp.where(load, 0, flags),
+            solver=s["solver"] & ~load, steps=jnp.where(load, 0, s["steps"]),
+            active=s["active"] | load, done=jnp.zeros((L,), bool))
 
-    K0 = f(jnp.zeros((B,), ftype), Z0)
-    zero_b = jnp.zeros((B,), ftype)
-    carry = dict(t=zero_b, h=jnp.full((B,), _FIRST_STEP, ftype), Z=Z0, K1=K0, Zs=Z0, Ks=K0,
-                 hs=zero_b, flags=jnp.zeros((B,), jnp.int32), solver=jnp.zeros((B,), bool),
-                 steps=jnp.zeros((B,), jnp.int32), active=jnp.ones((B,), bool))
-    carry = jax.lax.while_loop(cond, body, carry)
+    def body(s):
+        stopped = jnp.sum(s["done"].astype(jnp.int32))
+        due = (stopped >= _REFILL_AT * L) | ((stopped > 0) & ~jnp.any(s["active"]))
+        return advance(jax.lax.cond(due, refill, lambda s_: s_, s))
 
-    flags, t_end, ZT = carry["flags"], carry["t"], carry["Z"]
-    crossed = (flags != 0) & ((flags & FLAG_NONFINITE) == 0)
-    margin = lambda Z_: plant.margin(coef["plant"], rows(Z_)[:lp.n_x])
+    def cond(s):
+        return jnp.any(s["active"] | s["done"])
 
-    def relocate(ZT, t_end):
-        return locate_in_step(margin, carry["Zs"], carry["Ks"], ZT, carry["K1"], t_end,
-                              carry["hs"], crossed)
+    # Every lane starts stopped, with no member: the first iteration gives each its first
+    # member through the same code as every later one (the same compiled arithmetic for
+    # every member, bit for bit).
+    lane = _take(queue, jnp.zeros((L,), jnp.int32))
+    lp0 = loop_of(lane)
+    Z0 = lp0.Z0
+    zero = jnp.zeros((L,), Z0.dtype)
+    s = dict(lane=lane, coef=lp0.coef, member=jnp.full((L,), N, jnp.int32),
+             next=jnp.asarray(0, jnp.int32),
+             out=dict(Z=jnp.zeros((Z0.shape[0], N + 1), Z0.dtype),
+                      flags=jnp.zeros((N + 1,), jnp.int32), t=jnp.zeros((N + 1,), Z0.dtype)),
+             t=zero, h=zero, Z=Z0, K1=Z0, Zs=Z0, Ks=Z0, hs=zero,
+             flags=jnp.zeros((L,), jnp.int32), solver=jnp.zeros((L,), bool),
+             steps=jnp.zeros((L,), jnp.int32), active=jnp.zeros((L,), bool),
+             done=jnp.ones((L,), bool))
+    s = jax.lax.while_loop(cond, body, s)
 
-    ZT, t_end = jax.lax.cond(jnp.any(crossed), relocate, lambda Z_, t_: (Z_, t_), ZT, t_end)
-    # A located member reports the limit it reached first, as diffrax's solve does
-    # (_closedloop._finish), not every limit past at the end of the step: a long step can
-    # end past two (a low singularity and the stroke, 1 of 460 runs of a sweep chunk).
-    Zs = carry["Zs"]
-    located = crossed & (margin(Zs) > 0) & jnp.all(jnp.isfinite(Zs), axis=0)
-    x_at = rows(ZT)[:lp.n_x]
-    flags = jnp.where(located, plant.flags(coef["plant"], x_at)
-                      | plant.nearest_limit(coef["plant"], x_at), flags)
-    return lp.result(ZT, flags, t_end, flag0,
-                     jnp.where(carry["solver"], FLAG_SOLVER, 0).astype(jnp.int32))
+    ZT = s["out"]["Z"][:, :N]
+    lp = _Loop(plant, controller, gains, trajectory, x0, c0, None, None)
+    n_x, n_c = lp.n_x, lp.n_c
+    xT = jnp.stack([ZT[i] for i in range(n_x)], axis=-1).astype(x0.dtype)
+    cost = jnp.stack([ZT[n_x + n_c + i] for i in range(4)], axis=-1).astype(x0.dtype)
+    return Rollout(iae=cost[:, :2], isv=cost[:, 2:],
+                   failure=(flag0 | s["out"]["flags"][:N]).astype(jnp.int32),
+                   t_end=s["out"]["t"][:N].astype(x0.dtype), state0=x0, final_state=xT)
