@@ -232,12 +232,18 @@ class _Loop:
     def result(self, ZT, flags, t_end, flag0, solver_flag):
         """The rollout of a loop's final state ``ZT`` (batch-last), its failure bits and
         times, the start's bits ``flag0`` and the solver's ``solver_flag``."""
-        x0, n_x, n_c = self.x0, self.n_x, self.n_c
-        xT = jnp.stack([ZT[i] for i in range(n_x)], axis=-1).astype(x0.dtype)
-        cost = jnp.stack([ZT[n_x + n_c + i] for i in range(4)], axis=-1).astype(x0.dtype)
         flags = flag0 | flags | self.flags_of(self.coef, ZT) | solver_flag
-        return Rollout(iae=cost[:, :2], isv=cost[:, 2:], failure=flags.astype(jnp.int32),
-                       t_end=t_end.astype(x0.dtype), state0=x0, final_state=xT)
+        return rollout_of(self.x0, self.n_c, ZT, flags, t_end)
+
+
+def rollout_of(x0, n_c, ZT, flags, t_end):
+    """The :class:`~biglide_jax.Rollout` of final batch-last states ``ZT`` (plant state,
+    ``n_c`` controller-state rows, the four criteria) from the start states ``x0``."""
+    n_x = x0.shape[-1]
+    xT = jnp.stack([ZT[i] for i in range(n_x)], axis=-1).astype(x0.dtype)
+    cost = jnp.stack([ZT[n_x + n_c + i] for i in range(4)], axis=-1).astype(x0.dtype)
+    return Rollout(iae=cost[:, :2], isv=cost[:, 2:], failure=flags.astype(jnp.int32),
+                   t_end=t_end.astype(x0.dtype), state0=x0, final_state=xT)
 
 
 def integrate(plant, controller, gains, trajectory, x0, c0, flag0, solver, dtype,

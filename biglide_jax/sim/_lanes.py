@@ -53,8 +53,7 @@ from .._errors import ConfigError
 from .._failure import FLAG_NONFINITE, FLAG_SOLVER
 from .._rows import rows
 from ._crossing import locate_in_step
-from ._closedloop import Rollout
-from ._fixedstep import _Loop, _rk_combine, _rk_stages
+from ._fixedstep import _Loop, _rk_combine, _rk_stages, rollout_of
 from ._solver import SOLVERS, explicit_tableau, method_order
 
 __all__ = ["ADAPTIVE_METHODS", "integrate_adaptive"]
@@ -65,11 +64,11 @@ _FIRST_STEP = 1e-3  # s, as rollout's dt0
 # A step this far below the horizon's rounding cannot advance its lane's time.
 _H_FLOOR = 1e-12
 # Lanes are refilled once this share of them has stopped (or none runs any more): each
-# refill locates, records and loads for all its lanes at once, and a refill per stopped
-# member cost about what the idle lanes had (on a sweep chunk's 415 fallback runs,
-# queues of 256 on 64 lanes against calls of 64 without a queue: at every stop 1.59-1.78 s
-# against 1.51-1.64 s; at an eighth 1.05-1.54 s against 1.56-1.86 s, CPU time 2.08-2.75 s
-# against 3.08-3.63 s; /work/exp15/qtest*.py).
+# refill locates, records and loads for all its lanes at once. On a sweep chunk's 415
+# fallback runs, queues of 256 on 64 lanes against calls of 64 without a queue, 6 rounds
+# interleaved (/work/exp15/qtest3.py): CPU time 1.87-2.61 s (best-median) against
+# 2.47-3.06 s. A refill at every stop was no faster than calls without a queue (qtest.py):
+# a refill's fixed work (the location's bisection, the gathers) cost what the idle lanes had.
 _REFILL_AT = 0.125
 
 
@@ -246,11 +245,5 @@ def integrate_adaptive(plant, controller, gains, trajectory, x0, c0, flag0, coun
              done=jnp.ones((L,), bool))
     s = jax.lax.while_loop(cond, body, s)
 
-    ZT = s["out"]["Z"][:, :N]
-    lp = _Loop(plant, controller, gains, trajectory, x0, c0, None, None)
-    n_x, n_c = lp.n_x, lp.n_c
-    xT = jnp.stack([ZT[i] for i in range(n_x)], axis=-1).astype(x0.dtype)
-    cost = jnp.stack([ZT[n_x + n_c + i] for i in range(4)], axis=-1).astype(x0.dtype)
-    return Rollout(iae=cost[:, :2], isv=cost[:, 2:],
-                   failure=(flag0 | s["out"]["flags"][:N]).astype(jnp.int32),
-                   t_end=s["out"]["t"][:N].astype(x0.dtype), state0=x0, final_state=xT)
+    return rollout_of(x0, c0.shape[-1], s["out"]["Z"][:, :N], flag0 | s["out"]["flags"][:N],
+                      s["out"]["t"][:N])
