@@ -72,13 +72,14 @@ def locate_in_step(margin, Z0, f0, Z1, f1, t1, h, crossed):
     (``f0``, ``f1``: the field at its ends; batch-last states): bisection on the step's
     cubic Hermite interpolant, the state (criteria included) taken there, on the failed
     side of the limit. A member whose step start is not inside the limits (a stiff
-    blow-up) keeps the step's end."""
+    blow-up) keeps the step's end. Returns ``(state, time, located)``, ``located`` the
+    members whose crossing was found."""
     def at(theta):
         return hermite(Z0, f0, Z1, f1, h, theta)
 
     ok = crossed & (margin(Z0) > 0) & jnp.all(jnp.isfinite(Z0), axis=0)
     hi = bisect_crossing(margin, at, t1)
-    return jnp.where(ok[None, :], at(hi), Z1), jnp.where(ok, t1 - h + hi * h, t1)
+    return jnp.where(ok[None, :], at(hi), Z1), jnp.where(ok, t1 - h + hi * h, t1), ok
 
 
 def rk4_tableau():

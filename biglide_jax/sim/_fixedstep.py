@@ -88,7 +88,7 @@ def _locate_crossings(field, margin, tableau, Z1, t1, h, crossed):
     Runge-Kutta method backwards from ``Z1`` (local error O(h^5)).
     """
     Z0, f0, f1 = step_back(field, tableau, t1, h, Z1)
-    return locate_in_step(margin, Z0, f0, Z1, f1, t1, h, crossed)
+    return locate_in_step(margin, Z0, f0, Z1, f1, t1, h, crossed)[:2]
 
 
 def batch_size(args, axes) -> int:

@@ -183,20 +183,16 @@ def integrate_adaptive(plant, controller, gains, trajectory, x0, c0, flag0, coun
         flags, Z, t = s["flags"], s["Z"], s["t"]
         crossed = done & (flags != 0) & ((flags & FLAG_NONFINITE) == 0)
         margin = lambda Z_: lane["plant"].margin(coef["plant"], rows(Z_)[:lp.n_x])
-        ZT, tT = jax.lax.cond(
+        ZT, tT, located = jax.lax.cond(
             jnp.any(crossed),
             lambda: locate_in_step(margin, s["Zs"], s["Ks"], Z, s["K1"], t, s["hs"], crossed),
-            lambda: (Z, t))
-        # A located member reports the limit it reached first, as diffrax's solve does
-        # (_closedloop._finish), not every limit past at the end of the step: a long step
-        # can end past two (a low singularity and the stroke, 1 of 460 runs of a sweep
-        # chunk).
-        Zs = s["Zs"]
-        located = crossed & (margin(Zs) > 0) & jnp.all(jnp.isfinite(Zs), axis=0)
-        x_at = rows(ZT)[:lp.n_x]
-        flags = jnp.where(located, lane["plant"].flags(coef["plant"], x_at)
-                          | lane["plant"].nearest_limit(coef["plant"], x_at), flags)
-        flags = (flags | lp.flags_of(coef, ZT)
+            lambda: (Z, t, jnp.zeros_like(crossed)))
+        # A located member reports the limit it reached first (the bits of the located
+        # state and its nearest limit), as diffrax's solve does (_closedloop._finish), not
+        # every limit past at the end of the step: a long step can end past two (a low
+        # singularity and the stroke, 1 of 460 runs of a sweep chunk).
+        nearest = lane["plant"].nearest_limit(coef["plant"], rows(ZT)[:lp.n_x])
+        flags = (jnp.where(located, nearest, flags) | lp.flags_of(coef, ZT)
                  | jnp.where(s["solver"], FLAG_SOLVER, 0)).astype(jnp.int32)
         slot = jnp.where(done & (m < N), m, N)  # N: the slot of no member
         out = dict(Z=s["out"]["Z"].at[:, slot].set(ZT), flags=s["out"]["flags"].at[slot].set(flags),
@@ -215,7 +211,7 @@ def integrate_adaptive(plant, controller, gains, trajectory, x0, c0, flag0, coun
             s, lane=lane, coef=coef, member=jnp.where(done, jnp.where(load, nxt, N), m),
             next=(s["next"] + jnp.sum(load.astype(jnp.int32))).astype(jnp.int32), out=out,
             t=jnp.where(load, zero, t), h=jnp.where(load, _FIRST_STEP, s["h"]), Z=Z, K1=K1,
-            Zs=jnp.where(load[None, :], Z, Zs), Ks=jnp.where(load[None, :], K1, s["Ks"]),
+            Zs=jnp.where(load[None, :], Z, s["Zs"]), Ks=jnp.where(load[None, :], K1, s["Ks"]),
             hs=jnp.where(load, zero, s["hs"]), flags=jnp.where(load, 0, flags),
             solver=s["solver"] & ~load, steps=jnp.where(load, 0, s["steps"]),
             active=s["active"] | load, done=jnp.zeros((L,), bool))
