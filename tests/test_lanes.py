@@ -95,29 +95,28 @@ def test_a_failure_is_located_at_the_crossing():
 
 def test_a_member_does_not_depend_on_its_lane_or_its_call_mates(elastic_batch):
     # every operation is elementwise along the lanes; the loop runs until the slowest lane
-    # stops, and a stopped lane is frozen: the same member first and last of a call, and
-    # in calls of 6, 7 and 16 lanes, and queued on 2 lanes, gives the same numbers bit for
-    # bit. (Not in a call of
-    # one lane, which XLA compiles to scalar code; the engine pads every call to 8 lanes
-    # or more.)
+    # stops, and a stopped lane is frozen: the same member first and last of a call of 8
+    # lanes, in another lane of the fixture's call, and queued on 8 lanes among 16 members
+    # (each lane taking the next member when its own stops) gives the same numbers bit
+    # for bit. The calls have a multiple of 8 lanes, as every call of the engine does
+    # (8, 64, 256): in a call of 6, XLA's CPU code rounds lanes 4 and 5 differently
+    # (member 3 in lanes 0 and 5: IAE_x 4.5948610e-05 against 4.5948588e-05; calls of 7,
+    # 10, 12, 20 and 24 copies of one member were lane-free; BENCHMARKS.md, log row 76).
     out, _, members = elastic_batch
     ctrl = bj.make_controller("smc-bs", PARAMS)
-    order = [3, 0, 1, 2, 4, 5, 3]
+    order = [3, 0, 1, 2, 4, 5, 1, 3]
     moved, _ = _lanes([members[i][0] for i in order], ctrl, [members[i][1] for i in order],
                       [members[i][2] for i in order])
-    # and on 2 lanes, each taking the next member of the queue when its own stops
-    queued, _ = _lanes([members[i][0] for i in order], ctrl, [members[i][1] for i in order],
-                       [members[i][2] for i in order], lanes=2)
-    pick = [1] + [0] * 15
-    alone, _ = _lanes([members[i][0] for i in pick], ctrl, [members[i][1] for i in pick],
-                      [members[i][2] for i in pick])
+    queue = order + [1, 5, 0, 2, 1, 4, 0, 3]
+    queued, _ = _lanes([members[i][0] for i in queue], ctrl, [members[i][1] for i in queue],
+                       [members[i][2] for i in queue], lanes=8)
     for k in ("iae", "isv", "failure", "t_end"):
-        a, b = np.asarray(getattr(moved, k)), np.asarray(getattr(out, k))
+        a, b, q = (np.asarray(getattr(r, k)) for r in (moved, out, queued))
         np.testing.assert_array_equal(a[0], a[-1], err_msg=k)
+        np.testing.assert_array_equal(a[2], a[6], err_msg=k)
         np.testing.assert_array_equal(a[0], b[3], err_msg=k)
         np.testing.assert_array_equal(a[2], b[1], err_msg=k)
-        np.testing.assert_array_equal(np.asarray(getattr(alone, k))[0], b[1], err_msg=k)
-        np.testing.assert_array_equal(np.asarray(getattr(queued, k)), a, err_msg=k)
+        np.testing.assert_array_equal(q, a[[order.index(i) for i in queue]], err_msg=k)
 
 
 def test_a_member_out_of_steps_is_flagged_alone():
@@ -128,8 +127,9 @@ def test_a_member_out_of_steps_is_flagged_alone():
     g0 = ctrl.default_gains(10.0, T1.start)
     stiff = eqx.tree_at(lambda g: (g.gamma, g.eps), g0, (g0.gamma * 0 + 200.0, g0.eps * 0 + 0.05))
     plants = [bj.ElasticPlant(P06, 0.0)] * 2
-    full, _ = _lanes(plants, ctrl, [g0, stiff], [T1, T1])
-    short, _ = _lanes(plants, ctrl, [g0, stiff], [T1, T1], max_steps=2400)
+    # (the budgets as arrays: one program for both)
+    full, _ = _lanes(plants, ctrl, [g0, stiff], [T1, T1], max_steps=np.asarray(20000, np.int32))
+    short, _ = _lanes(plants, ctrl, [g0, stiff], [T1, T1], max_steps=np.asarray(2400, np.int32))
     assert full.failure.tolist() == [0, 0]
     assert short.failure[0] == 0 and short.failure[1] & FLAG_SOLVER
     np.testing.assert_array_equal(short.iae[0], full.iae[0])

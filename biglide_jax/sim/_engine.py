@@ -199,8 +199,13 @@ class Engine:
             raise ConfigError(f"fast engine step dt = {self.dt!r} must be a number > 0")
         if not (isinstance(self.refinements, int) and 0 <= self.refinements <= 6):
             raise ConfigError(f"refinements = {self.refinements!r} must be an integer in 0..6")
-        if not (isinstance(self.lanes, int) and self.lanes >= 1):
-            raise ConfigError(f"lanes = {self.lanes!r} must be a positive integer")
+        # Calls of a whole number of the widest SIMD vectors (8 doubles) are the ones
+        # measured lane-free: in a call of 6, XLA's CPU code rounds the adaptive driver's
+        # lanes 4 and 5 differently (log row 76).
+        if not (isinstance(self.lanes, int) and self.lanes >= 8 and self.lanes % 8 == 0):
+            raise ConfigError(f"lanes = {self.lanes!r} must be a positive multiple of 8 (whole "
+                              "SIMD vectors of 8 doubles; in other calls a member's numbers "
+                              "can depend on its lane)")
         if self.dtype not in DTYPES:
             raise ConfigError(f"unknown engine dtype {self.dtype!r}; allowed: {', '.join(DTYPES)}")
         if not (isinstance(self.fallback, SolverConfig) and self.fallback.dt is None

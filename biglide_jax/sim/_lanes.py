@@ -3,7 +3,8 @@ r"""Adaptive steps on the batch-last layout: every member its own step size.
 :func:`integrate_adaptive` integrates a batch of closed loops from their start states,
 as the fixed-step driver (:mod:`._fixedstep`) does, on the same packed ``(n, B)`` state
 and the same field (``ClosedLoop.field`` through :class:`~._fixedstep._Loop`), with the
-step of each member (lane) chosen as diffrax's adaptive solve chooses it:
+step of each member (lane) chosen as diffrax's adaptive solve chooses it, but for the
+controller's exponent:
 
 * an explicit embedded Runge-Kutta pair with the first-same-as-last property (Tsit5,
   Dopri5: the last stage of an accepted step is the first of the next, so a step costs
@@ -13,8 +14,11 @@ step of each member (lane) chosen as diffrax's adaptive solve chooses it:
   the state, the criteria's accumulators included), the step accepted when that is below
   1, and the next step :math:`h \cdot \mathrm{clip}(0.9\,\|e\|^{-1/(p+1)})` (an integral
   controller: factor at most 10 after an accepted step, at most 0.9 and at least 0.2
-  after a rejected one; Hairer, Norsett & Wanner, *Solving ODEs I*, II.4), from a first
-  step of 1 ms (the ``dt0`` of :func:`~biglide_jax.rollout`);
+  after a rejected one; Hairer, Norsett & Wanner, *Solving ODEs I*, II.4). diffrax's
+  exponent is :math:`1/p` (its ``error_order``); on the fallback runs of a sweep chunk
+  (415 runs at rtol 1e-9) both take the same steps (median 4,108 with ours, 4,142 with
+  diffrax's: BENCHMARKS.md, log row 76). The first step is 1 ms (the ``dt0`` of
+  :func:`~biglide_jax.rollout`);
 * the last step ends exactly at the horizon; a member that takes ``max_steps`` steps
   (accepted and rejected) without reaching it is flagged as the solver's failure.
 
@@ -39,7 +43,9 @@ The results are not diffrax's bit for bit (the arithmetic is grouped differently
 moves the step sequence by rounding); they are held to the same reference, the adaptive
 solve at rtol 1e-10 (``tests/test_lanes.py``). Every operation is elementwise along the
 batch, and a stopped lane is frozen until it is refilled, so a member's numbers do not
-depend on the other members of its call, its lane or when it left the queue.
+depend on the other members of its call, its lane or when it left the queue, in calls of
+a multiple of 8 lanes, as the engine makes them (in a call of 6, XLA's CPU code rounds
+lanes 4 and 5 differently: log row 76).
 """
 
 from __future__ import annotations
@@ -58,7 +64,8 @@ from ._solver import SOLVERS, explicit_tableau, method_order
 
 __all__ = ["ADAPTIVE_METHODS", "integrate_adaptive"]
 
-# diffrax's PIDController defaults (an integral controller: pcoeff = dcoeff = 0).
+# diffrax's PIDController defaults (an integral controller: pcoeff = dcoeff = 0;
+# its exponent 1/p, ours 1/(p+1): module doc).
 _SAFETY, _FACTOR_MIN, _FACTOR_MAX = 0.9, 0.2, 10.0
 _FIRST_STEP = 1e-3  # s, as rollout's dt0
 # A step this far below the horizon's rounding cannot advance its lane's time.
