@@ -82,6 +82,28 @@ def test_mixed_batch_meets_the_contract_on_the_elastic_plant(smc_bs_elastic):
     assert np.all(out["error"][out["engine"] == 0] <= 1.0)
 
 
+def test_a_near_miss_is_verified_at_the_base_step_by_the_second_check():
+    # a gain row of the benchmark's eval (row 5 of benchmarks/problem.py's gain_batch: K
+    # and beta of the defaults scaled by these factors) whose IAE_y, 1e-6 m s, moves by
+    # about a quarter of its floor from 2 to 4 ms: the first check misses it by less than
+    # 2, the second (2 ms against 3 ms, margin 8) accepts it, within the contract
+    ctrl = bj.make_controller("smc-bs", PARAMS)
+    g0 = ctrl.default_gains(10.0, T1.start)
+    g = eqx.tree_at(lambda g: (g.k, g.beta), g0,
+                    (g0.k * np.array([0.9811327868458185, 0.9849713310599826]),
+                     g0.beta * np.array([1.0068249765877453, 1.00588758046297])))
+    args = (bj.stack([bj.ElasticPlant(P06, 0.0)]), ctrl, bj.stack([g]), bj.stack([T1]))
+    runs = [jax.tree.map(np.asarray, eqx.filter_jit(bj.batched_rollout)(
+        *args, in_axes=0, solver=bj.SolverConfig(dt=dt))) for dt in (2e-3, 4e-3)]
+    fine, coarse = ({k: getattr(r, k) for k in ("iae", "isv", "failure", "t_end")} for r in runs)
+    ok, ratio = step_doubling_check(fine, coarse, CONTRACT)
+    assert not ok[0] and 1.0 < ratio[0] <= 2.0
+    out, ref = _run_both([bj.ElasticPlant(P06, 0.0)], ctrl, [g], [T1])
+    assert out["engine"][0] == 0 and out["error"][0] <= 1.0
+    _assert_meets_contract(out, ref, ["near miss"])
+    np.testing.assert_allclose(out["iae"][0], fine["iae"][0], rtol=1e-9)  # the 2 ms run
+
+
 FLOAT32 = Engine(dtype="float32")
 
 

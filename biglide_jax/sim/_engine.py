@@ -33,6 +33,21 @@ same arrays as :func:`~biglide_jax.sim.run_stacked`, the adaptive diffrax path, 
    the relative part only, left 1-2 outside (BENCHMARKS.md, log row 69).
    A stiff member (a boundary layer past the method's stability limit, the exact sign)
    never passes: at :math:`2h` it blows up or its criteria jump.
+
+   *The second check.* :math:`2h` can be far from the asymptotic range where :math:`h`
+   is in it: on the throughput problem's gain rows, Tsit5's IAE_y is 1.3e-4 off at 2 ms
+   and 2.4e-2 off at 4 ms, 185 times more where the order says 32, so the first check
+   overstates the error at 2 ms more than a hundredfold, and 3,360 of 8,192 rows missed
+   it by a factor of at most 2 (their IAE_y, 1e-6 m s, moving by a quarter of its floor)
+   and were run again at 1 ms. A member that misses the first check by at most
+   :data:`_NEAR` (2) and failed at neither step is therefore run at :math:`1.5h` and
+   accepted on the same test against that run, with the margin
+   ``contract.near_margin`` (8; asymptotically :math:`|C_h - C_{1.5h}| \approx
+   (1.5^p - 1)|C_h - C|`, 6.6 for Tsit5). On the runs of 4,096 sweep samples x T1-T4 it
+   accepted 63-64 % of those it was tried on at the base step, 53-60 % at :math:`h/2`
+   and 16-50 % at :math:`h/4`, every one within the contract of the rtol 1e-10
+   reference (the worst at 0.33 of its tolerance), and all 3,360 of those eval rows
+   (BENCHMARKS.md, log row 76).
 2. **Refinement.** A member that fails the check is run again at :math:`h/2` and checked
    against its :math:`h` result, and so on ``refinements`` times. Not a member that
    failed (left the workspace) at both steps: its failure time converges far more
@@ -78,7 +93,8 @@ same arrays as :func:`~biglide_jax.sim.run_stacked`, the adaptive diffrax path, 
 Every member reports which path gave its numbers (``engine``: 0 for :math:`h`, :math:`k`
 for :math:`h/2^k`, -1 for adaptive; ``float32``: the base step's single-precision run)
 and its step-doubling estimate (``error``: the largest
-:math:`m|C_h - C_{2h}| / (r|C_h| + a_C)`, at most 1 when accepted; NaN when adaptive).
+:math:`m|C_h - C_{2h}| / (r|C_h| + a_C)`, at most 1 when accepted; the second check's,
+against :math:`C_{1.5h}`, where that one accepted it; NaN when adaptive).
 
 **Determinism.** The fixed-step driver is elementwise along the batch and runs calls of
 ``lanes`` members per device while every device can be given one, the rest of a pass in
@@ -122,7 +138,8 @@ class AccuracyContract:
     any run that moves the robot is above 1e-2 N^2 s.
 
     ``margin``: the step-doubling check accepts a difference of two steps within the
-    tolerance divided by it (module doc, 1.).
+    tolerance divided by it (module doc, 1.); ``near_margin`` is the second check's, on a
+    difference of the steps :math:`h` and :math:`1.5h` (module doc, 1.).
 
     ``failed_criteria`` False is for a caller that reports nothing of a failed member but
     its failure and failure time (the tuner, whose cost of a failed scenario is a function
@@ -136,15 +153,17 @@ class AccuracyContract:
     t_tol: float = 1e-5
     failed_criteria: bool = True
     margin: float = 4.0
+    near_margin: float = 8.0
 
     def __post_init__(self):
         for name in ("rtol", "iae_floor", "isv_floor", "t_tol"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
                 raise ConfigError(f"accuracy contract {name} = {v!r} must be a finite number >= 0")
-        if not (isinstance(self.margin, (int, float)) and np.isfinite(self.margin)
-                and self.margin >= 1):
-            raise ConfigError(f"accuracy contract margin = {self.margin!r} must be a finite number >= 1")
+        for name in ("margin", "near_margin"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 1):
+                raise ConfigError(f"accuracy contract {name} = {v!r} must be a finite number >= 1")
         if not isinstance(self.failed_criteria, bool):
             raise ConfigError(f"accuracy contract failed_criteria = {self.failed_criteria!r} must be "
                               "True or False")
@@ -423,6 +442,29 @@ def step_doubling_check(fine, coarse, contract: AccuracyContract):
     return ok, np.where(np.isfinite(ratio), ratio, np.inf)
 
 
+# The second check (module doc, 1.) is tried on a member whose first check's ratio is at
+# most this: on the runs of 4,096 sweep samples x T1-T4 it accepted 63-64 % of those at
+# the base step (none outside the contract), 27-33 % of those between 2 and 8, where the
+# run at 1.5h (2/3 of a run at h) costs about what the runs at h/2 it saves do.
+_NEAR = 2.0
+
+
+def _second_check(run_near, fine, coarse, ok, err, contract: AccuracyContract):
+    """``(ok, err)`` after the second check: each member that missed the first one by at
+    most :data:`_NEAR`, and failed at neither step, run at :math:`1.5h` (``run_near`` of
+    the indices, into ``fine`` and ``coarse``) and accepted on the ``near_margin``."""
+    near = np.flatnonzero(~ok & (np.asarray(fine["failure"]) == 0)
+                          & (np.asarray(coarse["failure"]) == 0) & (err <= _NEAR))
+    if near.size == 0:
+        return ok, err
+    ok_near, err_near = step_doubling_check(
+        _take(fine, near), run_near(near), dataclasses.replace(contract, margin=contract.near_margin))
+    ok, err = ok.copy(), err.copy()
+    ok[near] = ok_near
+    err[near[ok_near]] = err_near[ok_near]
+    return ok, err
+
+
 def _refinable(fine, coarse):
     """Per member: whether a finer step may still verify it (not failed at both steps)."""
     return ~((fine["failure"] != 0) & (coarse["failure"] != 0))
@@ -476,6 +518,10 @@ def run_members(plants, controller, gains, trajectories, *, engine="fast",
     run = lambda level, members, bar=None, dtype=None: _fixed_pass(
         args, starts, members, controller, eng.method, n_coarse * 2 ** (level + 1), eng.lanes, bar,
         dtype)
+    # the second check's step, 1.5 times level's (to the nearest whole number of steps)
+    run_near = lambda level, members: _fixed_pass(
+        args, starts, members, controller, eng.method,
+        max(1, round(n_coarse * 2 ** (level + 1) / 1.5)), eng.lanes)
     every = np.arange(n)
     coarse = run(-1, every)
     fine = run(0, every, progress, DTYPES[eng.dtype])
@@ -491,6 +537,7 @@ def run_members(plants, controller, gains, trajectories, *, engine="fast",
         for k in METRIC_KEYS:
             fine[k][redo] = again[k]
         ok[redo], err[redo] = ok_again, err_again
+    ok, err = _second_check(lambda m: run_near(0, m), fine, coarse, ok, err, eng.contract)
     out = {k: np.array(fine[k]) for k in METRIC_KEYS}
     out["engine"] = np.where(ok, 0, -1).astype(np.int32)
     out["error"] = err.copy()
@@ -507,6 +554,8 @@ def run_members(plants, controller, gains, trajectories, *, engine="fast",
             break
         finer = run(level, pending)
         ok, err = step_doubling_check(finer, last, eng.contract)
+        ok, err = _second_check(lambda m, level=level, pending=pending: run_near(level, pending[m]),
+                                finer, last, ok, err, eng.contract)
         for k in METRIC_KEYS:
             out[k][pending[ok]] = finer[k][ok]
         out["engine"][pending[ok]] = level
