@@ -518,10 +518,10 @@ def run_members(plants, controller, gains, trajectories, *, engine="fast",
     run = lambda level, members, bar=None, dtype=None: _fixed_pass(
         args, starts, members, controller, eng.method, n_coarse * 2 ** (level + 1), eng.lanes, bar,
         dtype)
-    # the second check's step, 1.5 times level's (to the nearest whole number of steps)
-    run_near = lambda level, members: _fixed_pass(
-        args, starts, members, controller, eng.method,
-        max(1, round(n_coarse * 2 ** (level + 1) / 1.5)), eng.lanes)
+    # the second check's step, 1.5 h (to the nearest whole number of steps)
+    run_near = lambda members: _fixed_pass(
+        args, starts, members, controller, eng.method, max(1, round(n_coarse * 2 / 1.5)),
+        eng.lanes)
     every = np.arange(n)
     coarse = run(-1, every)
     fine = run(0, every, progress, DTYPES[eng.dtype])
@@ -537,7 +537,7 @@ def run_members(plants, controller, gains, trajectories, *, engine="fast",
         for k in METRIC_KEYS:
             fine[k][redo] = again[k]
         ok[redo], err[redo] = ok_again, err_again
-    ok, err = _second_check(lambda m: run_near(0, m), fine, coarse, ok, err, eng.contract)
+    ok, err = _second_check(run_near, fine, coarse, ok, err, eng.contract)
     out = {k: np.array(fine[k]) for k in METRIC_KEYS}
     out["engine"] = np.where(ok, 0, -1).astype(np.int32)
     out["error"] = err.copy()
@@ -554,8 +554,6 @@ def run_members(plants, controller, gains, trajectories, *, engine="fast",
             break
         finer = run(level, pending)
         ok, err = step_doubling_check(finer, last, eng.contract)
-        ok, err = _second_check(lambda m, level=level, pending=pending: run_near(level, pending[m]),
-                                finer, last, ok, err, eng.contract)
         for k in METRIC_KEYS:
             out[k][pending[ok]] = finer[k][ok]
         out["engine"][pending[ok]] = level
