@@ -39,15 +39,16 @@ same arrays as :func:`~biglide_jax.sim.run_stacked`, the adaptive diffrax path, 
    and 2.4e-2 off at 4 ms, 185 times more where the order says 32, so the first check
    overstates the error at 2 ms more than a hundredfold, and 3,360 of 8,192 rows missed
    it by a factor of at most 2 (their IAE_y, 1e-6 m s, moving by a quarter of its floor)
-   and were run again at 1 ms. A member that misses the first check by at most
-   :data:`_NEAR` (2) and failed at neither step is therefore run at :math:`1.5h` and
-   accepted on the same test against that run, with the margin
+   and were run again at 1 ms. A member that misses the first check at the base step by
+   at most :data:`_NEAR` (2) and failed at neither step is therefore run at :math:`1.5h`
+   and accepted on the same test against that run, with the margin
    ``contract.near_margin`` (8; asymptotically :math:`|C_h - C_{1.5h}| \approx
    (1.5^p - 1)|C_h - C|`, 6.6 for Tsit5). On the runs of 4,096 sweep samples x T1-T4 it
-   accepted 63-64 % of those it was tried on at the base step, 53-60 % at :math:`h/2`
-   and 16-50 % at :math:`h/4`, every one within the contract of the rtol 1e-10
-   reference (the worst at 0.33 of its tolerance), and all 3,360 of those eval rows
-   (BENCHMARKS.md, log row 76).
+   accepted 63-64 % of those it was tried on, every one within the contract of the rtol
+   1e-10 reference (the worst at 0.33 of its tolerance), and all 3,360 of those eval
+   rows. It is not tried at the refinements: at :math:`h/2` and :math:`h/4` it accepted
+   53-60 % and 16-50 %, and whole sweeps were no faster with it there (BENCHMARKS.md,
+   log row 76).
 2. **Refinement.** A member that fails the check is run again at :math:`h/2` and checked
    against its :math:`h` result, and so on ``refinements`` times. Not a member that
    failed (left the workspace) at both steps: its failure time converges far more
