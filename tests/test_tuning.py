@@ -371,29 +371,24 @@ def elastic_problem():
     return tu.build_problem(cfg, PARAMS)
 
 
-def test_elastic_short_tune(elastic_problem, tmp_path):
-    """On the elastic plant: three steps from the pole-placement start lower the objective,
-    with finite gradients throughout."""
-    p = elastic_problem
-    hist = tu.optimise(p, out_dir=tmp_path, progress=False, measure=False)["history"]
-    # the baseline scores 1 up to the difference between the batched program that computed
-    # the references and the differentiable one (a lightly damped loop: 5e-6 here)
-    assert len(hist) == 3 and hist[0]["objective"] == pytest.approx(1.0, rel=1e-4)
-    assert all(np.isfinite(r["objective"]) for r in hist)
-    assert hist[-1]["objective"] < 0.9 * hist[0]["objective"]
-    assert p.objective.nonfinite_grad_entries == 0
-    # the first step at the reference path's tolerance, the others at the gradient's once
-    # the scenario was stable at the step before
-    assert all(r["stable"] == 1 for r in hist)
-    assert [r["gradient_rtol"] for r in hist] == [p.objective.solver.rtol] + [tu.DEFAULT_GRADIENT_RTOL["elastic"]] * 2
-
-
 def test_the_first_step_is_the_measurements_gradient(elastic_problem, tmp_path, monkeypatch):
     """The measurement of the gradient's cost ends with the first step's very call (raw0,
     eps_at(0), the reference tolerance), so the tune takes that result instead of computing
-    it again: the same history as a tune that measures nothing, one gradient fewer."""
+    it again: the same history as a tune that measures nothing, one gradient fewer. And on
+    the elastic plant, three steps from the pole-placement start lower the objective, with
+    finite gradients throughout."""
     p = elastic_problem
     plain = tu.optimise(p, out_dir=tmp_path / "plain", progress=False, measure=False)["history"]
+    # the baseline scores 1 up to the difference between the batched program that computed
+    # the references and the differentiable one (a lightly damped loop: 5e-6 here)
+    assert len(plain) == 3 and plain[0]["objective"] == pytest.approx(1.0, rel=1e-4)
+    assert all(np.isfinite(r["objective"]) for r in plain)
+    assert plain[-1]["objective"] < 0.9 * plain[0]["objective"]
+    assert p.objective.nonfinite_grad_entries == 0
+    # the first step at the reference path's tolerance, the others at the gradient's once
+    # the scenario was stable at the step before
+    assert all(r["stable"] == 1 for r in plain)
+    assert [r["gradient_rtol"] for r in plain] == [p.objective.solver.rtol] + [tu.DEFAULT_GRADIENT_RTOL["elastic"]] * 2
     obj = p.objective
     calls = []
     real = type(obj).value_and_grad
