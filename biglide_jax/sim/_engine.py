@@ -40,8 +40,8 @@ same arrays as :func:`~biglide_jax.sim.run_stacked`, the adaptive diffrax path, 
    overstates the error at 2 ms more than a hundredfold, and 3,360 of 8,192 rows missed
    it by a factor of at most 2 (their IAE_y, 1e-6 m s, moving by a quarter of its floor)
    and were run again at 1 ms. A member that misses the first check at the base step by
-   at most :data:`_NEAR` (2) and failed at neither step is therefore run at :math:`1.5h`
-   and accepted on the same test against that run, with the margin
+   at most :data:`_NEAR_MISS` (2) and failed at neither step is therefore run at
+   :math:`1.5h` and accepted on the same test against that run, with the margin
    ``contract.near_margin`` (8; asymptotically :math:`|C_h - C_{1.5h}| \approx
    (1.5^p - 1)|C_h - C|`, 6.6 for Tsit5). On the runs of 4,096 sweep samples x T1-T4 it
    accepted 63-64 % of those it was tried on, every one within the contract of the rtol
@@ -447,15 +447,15 @@ def step_doubling_check(fine, coarse, contract: AccuracyContract):
 # most this: on the runs of 4,096 sweep samples x T1-T4 it accepted 63-64 % of those at
 # the base step (none outside the contract), 27-33 % of those between 2 and 8, where the
 # run at 1.5h (2/3 of a run at h) costs about what the runs at h/2 it saves do.
-_NEAR = 2.0
+_NEAR_MISS = 2.0
 
 
 def _second_check(run_near, fine, coarse, ok, err, contract: AccuracyContract):
     """``(ok, err)`` after the second check: each member that missed the first one by at
-    most :data:`_NEAR`, and failed at neither step, run at :math:`1.5h` (``run_near`` of
+    most :data:`_NEAR_MISS`, and failed at neither step, run at :math:`1.5h` (``run_near`` of
     the indices, into ``fine`` and ``coarse``) and accepted on the ``near_margin``."""
     near = np.flatnonzero(~ok & (np.asarray(fine["failure"]) == 0)
-                          & (np.asarray(coarse["failure"]) == 0) & (err <= _NEAR))
+                          & (np.asarray(coarse["failure"]) == 0) & (err <= _NEAR_MISS))
     if near.size == 0:
         return ok, err
     ok_near, err_near = step_doubling_check(
