@@ -405,8 +405,9 @@ def test_a_member_far_from_the_contract_is_not_refined():
 
 
 @pytest.mark.parametrize("bad", [dict(kind="fastest"), dict(dt=-1e-3), dict(dt=float("nan")),
-                                 dict(refinements=-1), dict(method="euler"), dict(lanes=0), dict(lanes=100),
-                                 dict(dtype="float16"), dict(dtype="float32", kind="adaptive")])
+                                 dict(refinements=-1), dict(method="euler"), dict(lanes=0),
+                                 dict(lanes=100), dict(dtype="float16"),
+                                 dict(dtype="float32", kind="adaptive")])
 def test_bad_engine_settings_are_refused(bad):
     with pytest.raises(bj.ConfigError) as err:
         Engine(**bad)
