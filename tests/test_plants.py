@@ -248,13 +248,19 @@ STAY_CASES = [((0.0, 0.04), 0.0), ((0.0, 0.04), 0.3), ((0.03, 0.06), 0.0), ((0.0
 @pytest.mark.parametrize("P0,dm", STAY_CASES)
 def test_rest_state_stays_put(P0, dm):
     P0 = jnp.asarray(P0)
-    # The rigid plant's rest residual is exactly zero: it stays exactly.
+    # The rigid plant's rest residual is zero in eager arithmetic, and rounding-level
+    # (3e-19 to 3e-16 m/s^2) in the compiled field, where XLA contracts products into FMAs
+    # depending on the CPU (exactly zero on an AVX-512 machine, not on an AVX2 one). At
+    # (0.03, 0.06) with dm = 0.816 that residual grows to 2e-9 m and 2e-8 m/s over 2 s
+    # (AVX2); the bounds leave a margin of 50 over that.
     for d in (dm, 0.816):
         rigid = bj.RigidPlant(PARAMS, d)
         x = rigid.rest_state(P0)
         _, ys, ok = integrate(rigid, rigid.holding_force(P0), x, 2.0, n_save=5)
         assert bool(ok)
-        np.testing.assert_allclose(_np(ys), np.broadcast_to(_np(x), ys.shape), atol=1e-12)
+        dev = np.abs(_np(ys) - _np(x))
+        assert dev[:, :2].max() < 1e-7, (d, dev[:, :2].max())
+        assert dev[:, 2:].max() < 1e-6, (d, dev[:, 2:].max())
     frictions = ("smooth", "exact") if P0[1] < 0.03 else ("smooth", "exact", "none")
     for friction in frictions:
         plant = bj.ElasticPlant(PARAMS, dm, friction=friction)
