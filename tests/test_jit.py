@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import biglide_jax as bj
-from biglide_jax.sim import _batch, _jit
+from biglide_jax.sim import _batch, _fixedstep, _jit
 
 REGION = "xla_cpu_copy_insertion_use_region_analysis"
 
@@ -47,3 +47,61 @@ def test_region_copies_leave_every_result_bit_for_bit(layout):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     failed = np.asarray(with_option.failure) != 0
     assert failed.any() and not failed.all()
+
+
+def test_a_function_traced_once_is_run_once_per_trace_and_computes_the_same():
+    """``traced_once``: under a trace its Python runs once per signature however often the
+    program calls it, and through jit, grad and vmap it gives what the plain function
+    gives; called eagerly it runs every time, as the plain function does."""
+    runs = []
+
+    def plain(a, x):
+        runs.append(1)
+        return jax.numpy.sin(a["w"] * x) + a["b"] * x ** 2
+
+    once = _jit.traced_once(plain)
+    a = dict(w=np.float64(1.7), b=np.float64(-0.3))
+
+    def program(f, x):
+        for _ in range(5):
+            x = x + 0.1 * f(a, x)
+        return x
+
+    x = np.linspace(-1.0, 1.0, 16)
+    expected = jax.jit(lambda x: program(plain, x))(x)
+    del runs[:]
+    got = jax.jit(lambda x: program(once, x))(x)
+    assert len(runs) == 1
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(expected))
+    g_plain = jax.jit(jax.grad(lambda s: program(plain, x * s).sum()))(1.3)
+    g_once = jax.jit(jax.grad(lambda s: program(once, x * s).sum()))(1.3)
+    np.testing.assert_allclose(float(g_once), float(g_plain), rtol=1e-14)
+    v_plain = jax.jit(jax.vmap(lambda v: program(plain, v)))(x.reshape(4, 4))
+    v_once = jax.jit(jax.vmap(lambda v: program(once, v)))(x.reshape(4, 4))
+    np.testing.assert_array_equal(np.asarray(v_once), np.asarray(v_plain))
+    del runs[:]
+    program(once, x)
+    assert len(runs) == 5  # eager: no nested program
+
+
+def test_the_closed_loop_field_traced_once_gives_the_same_steps_bit_for_bit():
+    """Tsit5 steps of a batch through the field traced once (six calls a step, one trace)
+    and through the plain field, in one program each: the same numbers bit for bit."""
+    plants, ctrl, gains, trajs = _members(8)
+    x0, c0, _ = _fixedstep.start_states(plants, ctrl, gains, trajs, (0, 0, 0), "rest")
+    tableau = bj.SolverConfig(solver="tsit5", dt=2e-3).tableau()
+    lp = _fixedstep._Loop(plants, ctrl, gains, trajs, x0, c0, tableau, None)
+    a, b, c, need = lp.tableau
+
+    def steps(field):
+        def run(coef, Z):
+            for k in range(3):
+                Z = _fixedstep._rk_step(lambda t, Z_: field(lp.loop, lp.n_x, lp.n_c, coef, t, Z_),
+                                        a, b, c, need, 2e-3 * k, 2e-3, Z)
+            return Z
+        return jax.jit(run)(lp.coef, lp.Z0)
+
+    once = steps(_fixedstep._packed_field)
+    plain = steps(_fixedstep._packed_field.__wrapped__)
+    np.testing.assert_array_equal(np.asarray(once), np.asarray(plain))
+    assert np.isfinite(np.asarray(once)).all()

@@ -44,7 +44,7 @@ from ..controllers import AbstractController
 from ..plants import AbstractPlant
 from ..trajectories import AbstractTrajectory, Hold, RefSample
 from ._crossing import bisect_crossing, hermite, rk4_tableau, step_back
-from ._jit import filter_jit
+from ._jit import filter_jit, traced_once
 from ._solver import SOLVERS, SolverConfig
 
 __all__ = [
@@ -134,6 +134,7 @@ class ClosedLoop(eqx.Module):
         ref = computed_once(ref) if once else ref
         return self.plant.field(k["plant"], x, F), criteria_rates(ref.P, self.plant.pose(k["plant"], x), F)
 
+    @traced_once
     def vector_field(self, t, y, k=None):
         """The field on one member's arrays ``y = (x, c, cost)``, ``k`` the prepared
         constants (computed here when not given)."""
@@ -144,6 +145,7 @@ class ClosedLoop(eqx.Module):
         # the FSAL value, in two layouts), and XLA would evaluate its last terms twice.
         return computed_once((stack_rows(dx), stack_rows(dc) if dc else c, stack_rows(dcost)))
 
+    @traced_once
     def row_vector_field(self, t, y, k):
         """diffrax's term: ``y = (x, c, cost)``, each a tuple of rows (see
         :func:`_row_state`), ``k`` the prepared constants."""
@@ -151,6 +153,7 @@ class ClosedLoop(eqx.Module):
         dx, dc, dcost = self.field(k, t, x, c if isinstance(c, tuple) else (), once=True)
         return _like(dx, x), _like(dc, c), _like(dcost, cost)
 
+    @traced_once
     def held_vector_field(self, t, y, args):
         """diffrax's term of a sample interval: ``y = (x, cost)`` (arrays or rows),
         ``args = (k, force)``."""
@@ -208,9 +211,7 @@ def equilibrium_state(plant, controller, gains, P0, *, max_steps: int = 100):
     z0 = jnp.concatenate([x0[:n], rctrl.init_state()])
 
     def residual(z, _):
-        x = jnp.concatenate([z[:n], jnp.zeros(n)])
-        F, dc = rctrl.force(gains, rplant.measure(x), ref, z[n:])
-        return jnp.concatenate([rplant.vector_field(x, F)[n:], dc])
+        return _rest_residual(rplant, rctrl, gains, ref, z)
 
     solver = optx.Newton(rtol=1e-11, atol=1e-13)
 
@@ -229,6 +230,16 @@ def equilibrium_state(plant, controller, gains, P0, *, max_steps: int = 100):
     x = jnp.where(ok, x, plant.rest_state(P0))
     c = jnp.where(ok, z[n:], controller.init_state())
     return x, c, flag
+
+
+@traced_once
+def _rest_residual(plant, controller, gains, ref, z):
+    """The accelerations and controller-state rates at the positions and controller state
+    ``z`` with all velocities zero: zero at the equilibrium (:func:`equilibrium_state`)."""
+    n = plant.n_pos
+    x = jnp.concatenate([z[:n], jnp.zeros(n)])
+    F, dc = controller.force(gains, plant.measure(x), ref, z[n:])
+    return jnp.concatenate([plant.vector_field(x, F)[n:], dc])
 
 
 def _dense_tangent_solve(linear, b):

@@ -38,6 +38,7 @@ from ._adjoint import ADJOINTS, scan_steps
 from ._batch import vmap_layout, vmap_members
 from ._closedloop import ClosedLoop, Rollout, initial_state, rollout
 from ._crossing import locate_in_step, step_back
+from ._jit import traced_once
 from ._solver import SolverConfig, explicit_tableau
 
 __all__ = ["ADJOINTS", "batch_size", "batched_rollout", "integrate", "integrate_uniform",
@@ -191,10 +192,7 @@ class _Loop:
         self.loop, self.tableau = loop, tableau
 
     def field(self, coef, t, Z):
-        z = rows(Z)
-        n_x, n_c = self.n_x, self.n_c
-        dx, dc, dcost = self.loop.field(coef, t, z[:n_x], z[n_x:n_x + n_c])
-        return stack_rows(dx + dc + dcost).astype(Z.dtype)
+        return _packed_field(self.loop, self.n_x, self.n_c, coef, t, Z)
 
     def flags_of(self, coef, Z):
         return self.plant.flags(coef["plant"], rows(Z)[:self.n_x])
@@ -234,6 +232,15 @@ class _Loop:
         times, the start's bits ``flag0`` and the solver's ``solver_flag``."""
         flags = flag0 | flags | self.flags_of(self.coef, ZT) | solver_flag
         return rollout_of(self.x0, self.n_c, ZT, flags, t_end)
+
+
+@traced_once
+def _packed_field(loop, n_x, n_c, coef, t, Z):
+    """``ClosedLoop.field`` on the packed batch-last state ``Z``: ``n_x`` plant-state rows,
+    ``n_c`` controller-state rows and the four criteria."""
+    z = rows(Z)
+    dx, dc, dcost = loop.field(coef, t, z[:n_x], z[n_x:n_x + n_c])
+    return stack_rows(dx + dc + dcost).astype(Z.dtype)
 
 
 def rollout_of(x0, n_c, ZT, flags, t_end):

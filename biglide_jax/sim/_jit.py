@@ -103,6 +103,30 @@ def filter_jit(fn, *, compiler_options: tuple | None = REGION_COPIES):
     return call
 
 
+def traced_once(fn):
+    """``fn`` as one nested ``jax.jit`` call when any argument is traced (array leaves
+    traced, the rest static, as :func:`equinox.filter_jit` splits them); called directly
+    otherwise, so that an eager call stays eager.
+
+    For the functions a program evaluates many times with arguments of the same shapes: the
+    closed loop's field (every stage of every Runge-Kutta step that the trace unrolls, the
+    step back of a crossing, diffrax's first step), the equilibrium's residual (Newton's
+    iteration, its Jacobian, the implicit tangent). Inside a trace JAX then runs ``fn``'s
+    Python once per signature and reuses its jaxpr (and the jaxprs of its derivatives and
+    batched forms) at every other call; XLA inlines the calls before it optimises, so
+    the compiled program computes the same numbers.
+    """
+    nested = eqx.filter_jit(fn)
+
+    @functools.wraps(fn)
+    def call(*args, **kwargs):
+        if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((args, kwargs))):
+            return nested(*args, **kwargs)
+        return fn(*args, **kwargs)
+
+    return call
+
+
 def _split(args, kwargs):
     """``(treedef, static leaves with a marker for each traced one, traced leaves)``."""
     leaves, treedef = jax.tree.flatten((args, kwargs))
