@@ -6,6 +6,7 @@ import pytest
 
 import biglide_jax as bj
 from biglide_jax.sim import _batch, _fixedstep, _jit
+from biglide_jax.sim._closedloop import ClosedLoop, initial_state
 
 REGION = "xla_cpu_copy_insertion_use_region_analysis"
 
@@ -84,24 +85,30 @@ def test_a_function_traced_once_is_run_once_per_trace_and_computes_the_same():
     assert len(runs) == 5  # eager: no nested program
 
 
-def test_the_closed_loop_field_traced_once_gives_the_same_steps_bit_for_bit():
-    """Tsit5 steps of a batch through the field traced once (six calls a step, one trace)
-    and through the plain field, in one program each: the same numbers bit for bit."""
-    plants, ctrl, gains, trajs = _members(8)
-    x0, c0, _ = _fixedstep.start_states(plants, ctrl, gains, trajs, (0, 0, 0), "rest")
+def test_the_closed_loop_term_traced_once_gives_the_same_steps_bit_for_bit():
+    """Tsit5 steps of one member through diffrax's term, the field traced once (six calls a
+    step, one trace), and through the plain field, in one program each: the same numbers
+    bit for bit."""
+    plants, ctrl, gains, trajs = _members(1)
+    first = lambda t: jax.tree.map(lambda x: x[0], t)
+    loop = ClosedLoop(first(plants), ctrl, first(gains), first(trajs))
+    x0, c0, _ = initial_state(loop.plant, ctrl, loop.gains, loop.trajectory.start, "rest")
     tableau = bj.SolverConfig(solver="tsit5", dt=2e-3).tableau()
-    lp = _fixedstep._Loop(plants, ctrl, gains, trajs, x0, c0, tableau, None)
-    a, b, c, need = lp.tableau
+    a, b, c, need = tableau
 
     def steps(field):
-        def run(coef, Z):
-            for k in range(3):
-                Z = _fixedstep._rk_step(lambda t, Z_: field(lp.loop, lp.n_x, lp.n_c, coef, t, Z_),
-                                        a, b, c, need, 2e-3 * k, 2e-3, Z)
-            return Z
-        return jax.jit(run)(lp.coef, lp.Z0)
+        def run(k, y):
+            Z = jax.numpy.concatenate([y[0], y[1], y[2]])
+            n_x, n_c = y[0].shape[0], y[1].shape[0]
 
-    once = steps(_fixedstep._packed_field)
-    plain = steps(_fixedstep._packed_field.__wrapped__)
+            def f(t, Z_):
+                return jax.numpy.concatenate(field(loop, t, (Z_[:n_x], Z_[n_x:n_x + n_c], Z_[n_x + n_c:]), k))
+            for i in range(3):
+                Z = _fixedstep._rk_step(f, a, b, c, need, 2e-3 * i, 2e-3, Z)
+            return Z
+        return jax.jit(run)(loop.prepare(), (x0, c0, jax.numpy.zeros(4)))
+
+    once = steps(ClosedLoop.vector_field)
+    plain = steps(ClosedLoop.vector_field.__wrapped__)
     np.testing.assert_array_equal(np.asarray(once), np.asarray(plain))
-    assert np.isfinite(np.asarray(once)).all()
+    assert np.isfinite(np.asarray(once)).all() and np.any(np.asarray(once) != 0)

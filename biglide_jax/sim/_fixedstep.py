@@ -38,7 +38,6 @@ from ._adjoint import ADJOINTS, scan_steps
 from ._batch import vmap_layout, vmap_members
 from ._closedloop import ClosedLoop, Rollout, initial_state, rollout
 from ._crossing import locate_in_step, step_back
-from ._jit import traced_once
 from ._solver import SolverConfig, explicit_tableau
 
 __all__ = ["ADJOINTS", "batch_size", "batched_rollout", "integrate", "integrate_uniform",
@@ -234,10 +233,14 @@ class _Loop:
         return rollout_of(self.x0, self.n_c, ZT, flags, t_end)
 
 
-@traced_once
 def _packed_field(loop, n_x, n_c, coef, t, Z):
     """``ClosedLoop.field`` on the packed batch-last state ``Z``: ``n_x`` plant-state rows,
-    ``n_c`` controller-state rows and the four criteria."""
+    ``n_c`` controller-state rows and the four criteria.
+
+    Not :func:`~._jit.traced_once` as the diffrax terms are: this driver's trace is short
+    (0.2 s for a pass), and inside the continuous adjoint's ``custom_vjp`` the nested
+    program leaked a tracer of the tuner's fast gradient (``UnexpectedTracerError``;
+    BENCHMARKS.md, log row 77)."""
     z = rows(Z)
     dx, dc, dcost = loop.field(coef, t, z[:n_x], z[n_x:n_x + n_c])
     return stack_rows(dx + dc + dcost).astype(Z.dtype)
