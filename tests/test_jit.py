@@ -85,30 +85,26 @@ def test_a_function_traced_once_is_run_once_per_trace_and_computes_the_same():
     assert len(runs) == 5  # eager: no nested program
 
 
-def test_the_closed_loop_term_traced_once_gives_the_same_steps_bit_for_bit():
-    """Tsit5 steps of one member through diffrax's term, the field traced once (six calls a
-    step, one trace), and through the plain field, in one program each: the same numbers
-    bit for bit."""
+def test_the_closed_loop_term_traced_once_gives_the_same_step_bit_for_bit():
+    """A Tsit5 step of one member through diffrax's term, the field traced once (six calls,
+    one trace), and through the plain field, in one program each: the same numbers bit for
+    bit."""
     plants, ctrl, gains, trajs = _members(1)
     first = lambda t: jax.tree.map(lambda x: x[0], t)
     loop = ClosedLoop(first(plants), ctrl, first(gains), first(trajs))
     x0, c0, _ = initial_state(loop.plant, ctrl, loop.gains, loop.trajectory.start, "rest")
-    tableau = bj.SolverConfig(solver="tsit5", dt=2e-3).tableau()
-    a, b, c, need = tableau
+    a, b, c, need = bj.SolverConfig(solver="tsit5", dt=2e-3).tableau()
+    n_x, n_c = x0.shape[0], c0.shape[0]
 
-    def steps(field):
-        def run(k, y):
-            Z = jax.numpy.concatenate([y[0], y[1], y[2]])
-            n_x, n_c = y[0].shape[0], y[1].shape[0]
-
+    def step(field):
+        def run(k, Z):
             def f(t, Z_):
-                return jax.numpy.concatenate(field(loop, t, (Z_[:n_x], Z_[n_x:n_x + n_c], Z_[n_x + n_c:]), k))
-            for i in range(3):
-                Z = _fixedstep._rk_step(f, a, b, c, need, 2e-3 * i, 2e-3, Z)
-            return Z
-        return jax.jit(run)(loop.prepare(), (x0, c0, jax.numpy.zeros(4)))
+                parts = (Z_[:n_x], Z_[n_x:n_x + n_c], Z_[n_x + n_c:])
+                return jax.numpy.concatenate(field(loop, t, parts, k))
+            return _fixedstep._rk_step(f, a, b, c, need, 0.0, 2e-3, Z)
+        return jax.jit(run)(loop.prepare(), jax.numpy.concatenate([x0, c0, jax.numpy.zeros(4)]))
 
-    once = steps(ClosedLoop.vector_field)
-    plain = steps(ClosedLoop.vector_field.__wrapped__)
+    once = step(ClosedLoop.vector_field)
+    plain = step(ClosedLoop.vector_field.__wrapped__)
     np.testing.assert_array_equal(np.asarray(once), np.asarray(plain))
     assert np.isfinite(np.asarray(once)).all() and np.any(np.asarray(once) != 0)

@@ -108,13 +108,16 @@ def traced_once(fn):
     traced, the rest static, as :func:`equinox.filter_jit` splits them); called directly
     otherwise, so that an eager call stays eager.
 
-    For the functions a program evaluates many times with arguments of the same shapes: the
-    closed loop's field (every stage of every Runge-Kutta step that the trace unrolls, the
-    step back of a crossing, diffrax's first step), the equilibrium's residual (Newton's
-    iteration, its Jacobian, the implicit tangent). Inside a trace JAX then runs ``fn``'s
-    Python once per signature and reuses its jaxpr (and the jaxprs of its derivatives and
-    batched forms) at every other call; XLA inlines the calls before it optimises, so
-    the compiled program computes the same numbers.
+    For the functions a program evaluates many times with arguments of the same shapes:
+    diffrax's terms of the closed loop (every stage of a step, the first step's guess, the
+    crossing's step back), the equilibrium's residual (Newton's iteration, its Jacobian,
+    the implicit tangent). Inside a trace JAX then runs ``fn``'s Python once per signature
+    and reuses its jaxpr (and the jaxprs of its derivatives and batched forms) at every
+    other call; XLA inlines the calls before it optimises, so the compiled program
+    computes the same numbers (``tests/test_jit.py``; the tables of ``biglide reproduce``
+    byte for byte). The trace of an adaptive vmapped rollout took 2.3-2.9 s instead of
+    3.3-3.9 s, a cold ``biglide reproduce`` traced for 92.5 and 104.6 s instead of 124.5
+    and 126.0 s (BENCHMARKS.md, log row 77).
     """
     nested = eqx.filter_jit(fn)
 
