@@ -191,7 +191,13 @@ class _Loop:
         self.loop, self.tableau = loop, tableau
 
     def field(self, coef, t, Z):
-        return _packed_field(self.loop, self.n_x, self.n_c, coef, t, Z)
+        # Not _jit.traced_once, as diffrax's terms are: this driver's trace is short (0.2 s
+        # a pass), and inside the continuous adjoint's custom_vjp the nested program leaked
+        # a tracer of the tuner's fast gradient (UnexpectedTracerError; log row 77).
+        z = rows(Z)
+        n_x, n_c = self.n_x, self.n_c
+        dx, dc, dcost = self.loop.field(coef, t, z[:n_x], z[n_x:n_x + n_c])
+        return stack_rows(dx + dc + dcost).astype(Z.dtype)
 
     def flags_of(self, coef, Z):
         return self.plant.flags(coef["plant"], rows(Z)[:self.n_x])
@@ -231,19 +237,6 @@ class _Loop:
         times, the start's bits ``flag0`` and the solver's ``solver_flag``."""
         flags = flag0 | flags | self.flags_of(self.coef, ZT) | solver_flag
         return rollout_of(self.x0, self.n_c, ZT, flags, t_end)
-
-
-def _packed_field(loop, n_x, n_c, coef, t, Z):
-    """``ClosedLoop.field`` on the packed batch-last state ``Z``: ``n_x`` plant-state rows,
-    ``n_c`` controller-state rows and the four criteria.
-
-    Not :func:`~._jit.traced_once` as the diffrax terms are: this driver's trace is short
-    (0.2 s for a pass), and inside the continuous adjoint's ``custom_vjp`` the nested
-    program leaked a tracer of the tuner's fast gradient (``UnexpectedTracerError``;
-    BENCHMARKS.md, log row 77)."""
-    z = rows(Z)
-    dx, dc, dcost = loop.field(coef, t, z[:n_x], z[n_x:n_x + n_c])
-    return stack_rows(dx + dc + dcost).astype(Z.dtype)
 
 
 def rollout_of(x0, n_c, ZT, flags, t_end):
