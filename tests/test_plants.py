@@ -248,11 +248,11 @@ STAY_CASES = [((0.0, 0.04), 0.0), ((0.0, 0.04), 0.3), ((0.03, 0.06), 0.0), ((0.0
 @pytest.mark.parametrize("P0,dm", STAY_CASES)
 def test_rest_state_stays_put(P0, dm):
     P0 = jnp.asarray(P0)
-    # The rigid plant's rest residual is zero in eager arithmetic, and rounding-level
-    # (3e-19 to 3e-16 m/s^2) in the compiled field, where XLA contracts products into FMAs
-    # depending on the CPU (exactly zero on an AVX-512 machine, not on an AVX2 one). At
-    # (0.03, 0.06) with dm = 0.816 that residual grows to 2e-9 m and 2e-8 m/s over 2 s
-    # (AVX2); the bounds leave a margin of 50 over that.
+    # The rigid plant's rest residual is zero in eager arithmetic; in the compiled field it
+    # is rounding-level and depends on the CPU: 3e-19 to 3e-16 m/s^2 on an AVX2 machine
+    # (the exact-zero version of this test passed on the AVX-512 one of earlier runs;
+    # BENCHMARKS.md, log row 77). At (0.03, 0.06) with dm = 0.816 that residual grows to
+    # 2e-9 m and 2e-8 m/s over 2 s; the bounds leave a margin of 50 over that.
     for d in (dm, 0.816):
         rigid = bj.RigidPlant(PARAMS, d)
         x = rigid.rest_state(P0)

@@ -116,7 +116,7 @@ def traced_once(fn):
     other call; XLA inlines the calls before it optimises, so the compiled program
     computes the same numbers (``tests/test_jit.py``; the tables of ``biglide reproduce``
     byte for byte). The trace of an adaptive vmapped rollout took 2.3-2.9 s instead of
-    3.3-3.9 s, a cold ``biglide reproduce`` traced for 92.5 and 104.6 s instead of 124.5
+    3.2-3.9 s, a cold ``biglide reproduce`` traced for 92.5 and 104.6 s instead of 124.5
     and 126.0 s (BENCHMARKS.md, log row 77).
     """
     nested = eqx.filter_jit(fn)
