@@ -576,6 +576,37 @@ def test_reproduce_adds_tuned_controllers(tmp_path):
     assert "| rigid | smc-bs | rigid (`" in text and "0.816 -> 0.5" in text
 
 
+def test_reproduce_runs_on_device_workers_as_it_runs_alone():
+    """``biglide reproduce`` gives its runs to one worker thread per device
+    (``sim/_workers.py``): two threads tracing and running the same program at once give
+    the rows of a run in the caller's thread, each task's batches on its own group."""
+    from biglide_jax.sim._workers import DeviceWorkers
+    p = bj.paper_params()
+    trajs, dms = ["T1", "T2"], [0.0, 0.816]
+    alone = rp.study(p, "rigid", ["smc-bs"], trajs, dms)
+    dev = jax.devices()[0]
+    seen = []
+
+    def task(kind):
+        seen.append(bj.batch_devices())
+        return rp.study(p, kind, ["smc-bs"], trajs, dms)
+
+    with DeviceWorkers([(dev,), (dev,)]) as workers:
+        assert workers.beside
+        handles = [workers.submit(task, "rigid") for _ in range(3)]
+        got = [workers.wait(h) for h in handles]
+    assert seen == [[dev]] * 3
+    for rows, series in got:
+        assert rows == alone[0]
+        for key, s in alone[1].items():
+            np.testing.assert_array_equal(series[key]["P"], s["P"])
+    with pytest.raises(ValueError, match="at least one device"):
+        DeviceWorkers([(dev,), ()])
+    # no workers: the task runs in the caller's thread when its result is asked for
+    lazy = DeviceWorkers().submit(task, "rigid")
+    assert len(seen) == 3 and lazy.result()[0] == alone[0] and len(seen) == 4
+
+
 def test_config_is_validated():
     with pytest.raises(bj.ConfigError):
         tu.TuneConfig(controller="nope").check()

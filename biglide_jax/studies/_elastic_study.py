@@ -24,6 +24,7 @@ from ..io._plotting import capacity_figure, criteria_bars, response_figure
 from ..model._dynamics import operational_inertia
 
 from ..sim._closedloop import SolverConfig, linearised_eigenvalues
+from ..sim._workers import DeviceWorkers
 from ..trajectories._trajectories import PAPER_TRAJECTORIES
 from ._capacity import payload_capacity
 from ._runs import N_SAVE, study, with_zeta
@@ -69,29 +70,54 @@ def _eigen(params):
     return rows
 
 
-def elastic_section(params, out, *, trajs, dms, progress=None, capacity_iters=6,
-                    fig_format="png", engine="fast"):
-    """Run the section's studies; returns a dict with ``rows_e``, ``rows_r`` (the metric
-    rows of the new laws), ``sens``, ``cap``, ``cap_traj``, ``eig``, ``figures``."""
+def section_tasks(params, *, trajs, dms, progress=None, capacity_iters=6, engine="fast",
+                  submit=None) -> dict:
+    """The section's runs, each given to ``submit(controller, fn, *args, **kwargs)``, which
+    returns a handle with ``result()`` (``biglide reproduce`` gives each controller's runs
+    to one of its device workers, :meth:`~biglide_jax.sim._workers.DeviceWorkers.submit_for`):
+    ``{"study": {kind: [handle per controller]}, "sens": [(zeta, meas, b_t, [handle per
+    controller] or None: the design case's study)], "cap": {kind: {controller: handle}},
+    "eig": handle}``. :func:`section_results` collects them. ``submit`` None: each runs
+    in this thread when its result is first asked for."""
+    submit = DeviceWorkers().submit_for if submit is None else submit
     names = list(ELASTIC_CONTROLLERS)
-    rows_e, series_e = run_study(params, params, "elastic", names, trajs, dms, progress=progress)
-    rows_r, series_r = run_study(params, params, "rigid", names, trajs, dms, progress=progress)
-    sens = []
+    tasks = dict(study={kind: [submit(c, run_study, params, params, kind, [c], trajs, dms, progress=progress)
+                               for c in names] for kind in ("elastic", "rigid")})
+    tasks["sens"] = []
     for zeta in ZETAS:
         pz = with_zeta(params, zeta)
         for meas in SENS_MEASUREMENTS:
-            if meas == MEASUREMENT and pz is params:
-                rows = rows_e
-            else:
-                rows, _ = run_study(pz, params, "elastic", names, trajs, dms, measurement=meas,
-                                    progress=progress, n_save=0, engine=engine)
-            sens += [dict(zeta=zeta, measurement=meas, b_t=float(pz.b_t), **r) for r in rows]
+            task = None if meas == MEASUREMENT and pz is params else [submit(
+                c, run_study, pz, params, "elastic", [c], trajs, dms, measurement=meas,
+                progress=progress, n_save=0, engine=engine) for c in names]
+            tasks["sens"].append((zeta, meas, float(pz.b_t), task))
     dm_max = float(params.dm_paper)
-    cap_traj = {kind: {c: payload_capacity(params, kind, c, dm_max=dm_max, iters=capacity_iters,
-                                           measurement=MEASUREMENT, progress=progress,
-                                           engine=engine)
-                       for c in names} for kind in ("elastic", "rigid")}
-    cap = {kind: {c: min(v.values()) for c, v in d.items()} for kind, d in cap_traj.items()}
+    tasks["cap"] = {kind: {c: submit(c, payload_capacity, params, kind, c, dm_max=dm_max,
+                                     iters=capacity_iters, measurement=MEASUREMENT,
+                                     progress=progress, engine=engine)
+                           for c in names} for kind in ("elastic", "rigid")}
+    tasks["eig"] = submit(None, _eigen, params)
+    return tasks
+
+
+def joined_study(handles):
+    """The ``(rows, series)`` of ``_runs.study`` from the handles of its controllers'
+    studies, in their order."""
+    rows, series = [], {}
+    for h in handles:
+        r, s = h.result()
+        rows += r
+        series.update(s)
+    return rows, series
+
+
+def section_results(tasks, params, out, *, dms, fig_format="png") -> dict:
+    """The results of :func:`section_tasks` as a dict with ``rows_e``, ``rows_r`` (the
+    metric rows of the new laws), ``sens``, ``cap``, ``cap_traj``, ``eig``, ``figures``,
+    its figures drawn in this thread."""
+    names = list(ELASTIC_CONTROLLERS)
+    rows_e, series_e = joined_study(tasks["study"]["elastic"])
+    rows_r, series_r = joined_study(tasks["study"]["rigid"])
     figures = []
     for kind, series, rows in (("elastic", series_e, rows_e), ("rigid", series_r, rows_r)):
         for t in ("T1", "T3"):
@@ -105,11 +131,17 @@ def elastic_section(params, out, *, trajs, dms, progress=None, capacity_iters=6,
             criteria_bars(rows, dm, f"elastic-aware laws over T1-T4, {kind} plant, dm = {dm:g} kg",
                           out / name)
             figures.append(name)
+    sens = []
+    for zeta, meas, b_t, task in tasks["sens"]:
+        rows = rows_e if task is None else joined_study(task)[0]
+        sens += [dict(zeta=zeta, measurement=meas, b_t=b_t, **r) for r in rows]
+    cap_traj = {kind: {c: h.result() for c, h in d.items()} for kind, d in tasks["cap"].items()}
+    cap = {kind: {c: min(v.values()) for c, v in d.items()} for kind, d in cap_traj.items()}
     name = f"fig_elastic_aware_capacity.{fig_format}"
-    capacity_figure(cap, dm_max, out / name)
+    capacity_figure(cap, float(params.dm_paper), out / name)
     figures.append(name)
     return dict(rows_e=rows_e, rows_r=rows_r, sens=sens, cap=cap, cap_traj=cap_traj,
-                eig=_eigen(params), figures=figures)
+                eig=tasks["eig"].result(), figures=figures)
 
 
 def _total(rows, c, dm=None):

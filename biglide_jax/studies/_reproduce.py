@@ -23,6 +23,7 @@ from __future__ import annotations
 import csv
 import json
 import pathlib
+import threading
 import time
 
 import numpy as np
@@ -37,10 +38,12 @@ from ..controllers import (
 from ..io._plotting import capacity_figure, check_format, criteria_bars, response_figure
 from ..model._params import Params, paper_params
 from ..plants._modes import modes
+from ..sim._batch import batch_devices
 from ..sim._closedloop import linearised_eigenvalues
+from ..sim._workers import DeviceWorkers
 from ..trajectories._trajectories import PAPER_TRAJECTORIES
 from ._capacity import payload_capacity
-from ._elastic_study import elastic_section, n_rollouts, section_lines
+from ._elastic_study import joined_study, n_rollouts, section_lines, section_results, section_tasks
 from ._runs import study, with_zeta as _with_zeta
 from ._simulate import make_plant
 from ._table import CRITERIA_TYPES, typed_frame
@@ -158,6 +161,20 @@ def _tuned_study(params, kind, tuned: dict, trajs, dms, *, progress=None):
     return rows, series
 
 
+class _SharedProgress:
+    """A progress bar the device workers' tasks update together."""
+
+    def __init__(self, bar):
+        self._bar, self._lock = bar, threading.Lock()
+
+    def update(self, n=1):
+        with self._lock:
+            self._bar.update(n)
+
+    def close(self):
+        self._bar.close()
+
+
 def reproduce(out_dir="results/reproduce", params: Params | None = None, *, progress: bool = True,
               capacity_iters: int = 6, tuned=None, fig_format: str = "png",
               engine="adaptive") -> pd.DataFrame:
@@ -191,43 +208,74 @@ def reproduce(out_dir="results/reproduce", params: Params | None = None, *, prog
               + 2 * len(ctrls) * 8 * (1 + capacity_iters)
               + n_tuned * (per_ctrl + 8 * (1 + capacity_iters))
               + n_rollouts(capacity_iters, len(trajs), len(dms)))
-    bar = tqdm(total=n_runs, desc="reproduce", unit="rollout", disable=not progress)
-
-    rows_e, series_e = study(params, "elastic", ctrls, trajs, dms, progress=bar)
-    rows_r, series_r = study(params, "rigid", ctrls, trajs, dms, progress=bar)
-    tuned_rows, tuned_series = {}, {}
-    for kind in ("elastic", "rigid"):
-        tuned_rows[kind], tuned_series[kind] = _tuned_study(params, kind, tuned[kind], trajs, dms,
-                                                            progress=bar)
-    rows_e, rows_r = rows_e + tuned_rows["elastic"], rows_r + tuned_rows["rigid"]
-    series_e, series_r = {**series_e, **tuned_series["elastic"]}, {**series_r, **tuned_series["rigid"]}
-    # Beyond the paper: the elastic-aware laws (measurement both), their own section
-    sec = elastic_section(params, out, trajs=trajs, dms=dms, progress=bar, engine=engine,
-                          capacity_iters=capacity_iters, fig_format=fig_format)
-    _write_csv(out / "metrics.csv", rows_e + sec["rows_e"], METRIC_COLUMNS + ["t_end"])
-    _write_csv(out / "metrics_rigid.csv", rows_r + sec["rows_r"], METRIC_COLUMNS + ["t_end"])
-
-    sens_rows = []
-    for zeta in ZETAS:
-        pz = _with_zeta(params, zeta)
-        for meas in SENSITIVITY_MEASUREMENTS:
-            if meas == "link" and abs(zeta - float(params.zeta_t)) < 1e-15:
-                rows = rows_e
-            else:
-                rows, _ = study(pz, "elastic", ctrls, trajs, dms, measurement=meas, progress=bar,
-                                n_save=0, engine=engine)
-            sens_rows += [dict(zeta=zeta, measurement=meas, b_t=float(pz.b_t), **r) for r in rows]
-    _write_csv(out / "sensitivity.csv", sens_rows,
-               ["zeta", "measurement", "b_t"] + METRIC_COLUMNS + ["t_end"])
-
-    cap_traj = {kind: {c: payload_capacity(params, kind, c, dm_max=dm_max, iters=capacity_iters,
-                                           progress=bar, engine=engine) for c in ctrls}
+    bar = _SharedProgress(tqdm(total=n_runs, desc="reproduce", unit="rollout", disable=not progress))
+    # Every run is a task of the device workers, submitted before any result is read, the
+    # ones whose figures come first, each controller's on one device (the programs it
+    # shares are compiled once); the figures are drawn here as their runs come in.
+    with DeviceWorkers([(d,) for d in batch_devices()], name="biglide-reproduce") as workers:
+        submit = workers.submit_for
+        runs = {kind: [submit(c, study, params, kind, [c], trajs, dms, progress=bar) for c in ctrls]
                 for kind in ("elastic", "rigid")}
-    for kind in ("elastic", "rigid"):
-        for name, (g, _) in tuned[kind].items():
-            cap_traj[kind][name + TUNED_SUFFIX] = payload_capacity(
-                params, kind, name, dm_max=dm_max, iters=capacity_iters, progress=bar,
-                gains={t: g for t in trajs}, measurement=design_measurement(name), engine=engine)
+        tuned_runs = {kind: {name: submit(name, _tuned_study, params, kind,
+                                          {name: tuned[kind][name]}, trajs, dms, progress=bar)
+                             for name in tuned[kind]}
+                      for kind in ("elastic", "rigid")}
+        sec_tasks = section_tasks(params, trajs=trajs, dms=dms, progress=bar, engine=engine,
+                                  capacity_iters=capacity_iters, submit=submit)
+        sens_tasks = []
+        for zeta in ZETAS:
+            pz = _with_zeta(params, zeta)
+            for meas in SENSITIVITY_MEASUREMENTS:
+                task = None if meas == "link" and abs(zeta - float(params.zeta_t)) < 1e-15 else [submit(
+                    c, study, pz, "elastic", [c], trajs, dms, measurement=meas, progress=bar, n_save=0,
+                    engine=engine) for c in ctrls]
+                sens_tasks.append((zeta, meas, float(pz.b_t), task))
+        cap_tasks = {kind: {c: submit(c, payload_capacity, params, kind, c, dm_max=dm_max,
+                                      iters=capacity_iters, progress=bar, engine=engine) for c in ctrls}
+                     for kind in ("elastic", "rigid")}
+        for kind in ("elastic", "rigid"):
+            for name, (g, _) in tuned[kind].items():
+                cap_tasks[kind][name + TUNED_SUFFIX] = submit(
+                    name, payload_capacity, params, kind, name, dm_max=dm_max,
+                    iters=capacity_iters, progress=bar, gains={t: g for t in trajs},
+                    measurement=design_measurement(name), engine=engine)
+        eig_task = submit(None, _eigen_table, params)
+        margin_task = submit(None, _margin_table, params, tuned["elastic"])
+
+        rows_e, series_e = joined_study(runs["elastic"])
+        rows_r, series_r = joined_study(runs["rigid"])
+        tuned_rows, tuned_series = {}, {}
+        for kind in ("elastic", "rigid"):
+            tuned_rows[kind], tuned_series[kind] = joined_study(tuned_runs[kind].values())
+        rows_e, rows_r = rows_e + tuned_rows["elastic"], rows_r + tuned_rows["rigid"]
+        series_e, series_r = {**series_e, **tuned_series["elastic"]}, {**series_r, **tuned_series["rigid"]}
+        figures = []
+        for kind, series, rows in (("elastic", series_e, rows_e), ("rigid", series_r, rows_r)):
+            labels = ctrls + [n + TUNED_SUFFIX for n in tuned[kind]]
+            for t in ("T1", "T2"):
+                for dm in dms:
+                    name = f"fig_{kind}_{t}_dm{dm:g}.{fig_format}"
+                    response_figure({c: series[(c, t, dm)] for c in labels},
+                                    f"{kind} plant, {t}, dm = {dm:g} kg", out / name)
+                    figures.append(name)
+            for dm in dms:
+                name = f"fig_{kind}_criteria_dm{dm:g}.{fig_format}"
+                criteria_bars(rows, dm, f"criteria over T1-T4, {kind} plant, dm = {dm:g} kg", out / name)
+                figures.append(name)
+        # Beyond the paper: the elastic-aware laws (measurement both), their own section
+        sec = section_results(sec_tasks, params, out, dms=dms, fig_format=fig_format)
+        _write_csv(out / "metrics.csv", rows_e + sec["rows_e"], METRIC_COLUMNS + ["t_end"])
+        _write_csv(out / "metrics_rigid.csv", rows_r + sec["rows_r"], METRIC_COLUMNS + ["t_end"])
+
+        sens_rows = []
+        for zeta, meas, b_t, task in sens_tasks:
+            rows = rows_e if task is None else joined_study(task)[0]
+            sens_rows += [dict(zeta=zeta, measurement=meas, b_t=b_t, **r) for r in rows]
+        _write_csv(out / "sensitivity.csv", sens_rows,
+                   ["zeta", "measurement", "b_t"] + METRIC_COLUMNS + ["t_end"])
+
+        cap_traj = {kind: {c: workers.wait(h) for c, h in d.items()} for kind, d in cap_tasks.items()}
+        eig, margins = workers.wait(eig_task), workers.wait(margin_task)
     bar.close()
     cap = {kind: {c: min(v.values()) for c, v in d.items()} for kind, d in cap_traj.items()}
     with open(out / "capacity.csv", "w", newline="") as fh:
@@ -239,25 +287,9 @@ def reproduce(out_dir="results/reproduce", params: Params | None = None, *, prog
         for kind, d in sec["cap_traj"].items():
             for c, v in d.items():
                 w.writerow([kind, c, *(v[t] for t in trajs), sec["cap"][kind][c]])
-
-    figures = []
-    for kind, series, rows in (("elastic", series_e, rows_e), ("rigid", series_r, rows_r)):
-        labels = ctrls + [n + TUNED_SUFFIX for n in tuned[kind]]
-        for t in ("T1", "T2"):
-            for dm in dms:
-                name = f"fig_{kind}_{t}_dm{dm:g}.{fig_format}"
-                response_figure({c: series[(c, t, dm)] for c in labels},
-                                f"{kind} plant, {t}, dm = {dm:g} kg", out / name)
-                figures.append(name)
-        for dm in dms:
-            name = f"fig_{kind}_criteria_dm{dm:g}.{fig_format}"
-            criteria_bars(rows, dm, f"criteria over T1-T4, {kind} plant, dm = {dm:g} kg", out / name)
-            figures.append(name)
     capacity_figure(cap, dm_max, out / f"fig_capacity.{fig_format}")
     figures.append(f"fig_capacity.{fig_format}")
 
-    eig = _eigen_table(params)
-    margins = _margin_table(params, tuned["elastic"])
     elapsed = time.perf_counter() - t_start
     new_lines, (pick, table, target) = section_lines(params, sec, rows_e, rows_r)
     claims = _claims(rows_e, rows_r, series_e, series_r, cap) + [_pick_claim(pick, table, target)]
