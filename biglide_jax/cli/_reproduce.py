@@ -27,7 +27,8 @@ def add_parser(sub, parents):
                          "for each plant the tunes made on that plant are preferred")
     # adaptive by default: the whole study was measured slower on the fast engine (warm
     # cache, 290 s against 269 s: many of its runs fail and go to the adaptive path after
-    # both fixed steps; BENCHMARKS.md, log row 61; 63.9-66.6 s against 48.8-49.0 s, row 77)
+    # both fixed steps; BENCHMARKS.md, log row 61; 63.9-66.6 s against 48.8-49.0 s, row 77; on
+    # the device workers 48.9-50.3 s against 36.9-37.7 s, row 78)
     add_engine_options(sp, default="adaptive")
     add_format_option(sp)
     add_progress_option(sp)

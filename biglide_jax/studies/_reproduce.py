@@ -16,6 +16,14 @@
 
 and writes ``metrics.csv``, ``metrics_rigid.csv``, ``sensitivity.csv``,
 ``capacity.csv``, figures like the paper's Figs 3-8, and ``report.md``.
+
+A call of 8 members keeps one device busy, so the runs are tasks of one worker thread per
+device (:class:`~biglide_jax.sim._workers.DeviceWorkers`), every run of a controller on
+the same device (its programs are then compiled for that device alone: a program run on
+two devices is compiled twice), and the figures are drawn in the caller's thread as their
+runs come in. On the 2-core machine a warm run took 40-43 s against 51-52 s on one
+device, a cold one 294 and 314 s against 353 and 500 s, the tables byte for byte the
+same (BENCHMARKS.md, log row 78).
 """
 
 from __future__ import annotations
