@@ -165,7 +165,10 @@ def test_bench_is_not_a_command(capsys):
 def test_reproduce_writes_everything(tmp_path, capsys):
     assert main(["reproduce", "--out", str(tmp_path), "--no-progress", "--capacity-iters", "2"]) == 0
     rows = list(csv.DictReader(open(tmp_path / "metrics.csv")))
-    assert len(rows) == 40
+    # the paper's five controllers and, beyond the paper, the elastic-aware laws, each on
+    # T1-T4 x dm in {0, 0.816}
+    expected = list(bj.PAPER_CONTROLLERS) + list(bj.ELASTIC_CONTROLLERS)
+    assert [r["controller"] for r in rows] == [c for c in expected for _ in range(8)]
     assert list(rows[0])[:9] == ["controller", "trajectory", "dm", "iae_x", "iae_y", "isv_1", "isv_2",
                                  "stable", "failure"]
     assert len(list(tmp_path.glob("*.png"))) >= 4

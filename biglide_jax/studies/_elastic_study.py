@@ -111,6 +111,26 @@ def joined_study(handles):
     return rows, series
 
 
+def study_figures(out, kind, series, rows, labels, shown, dms, *, stem, what=None,
+                  fig_format="png") -> list[str]:
+    """One plant's figures of a study, in ``out``: the responses of the controllers
+    ``labels`` on each trajectory of ``shown`` at each payload of ``dms``, then the
+    criteria over T1-T4 at each payload (titled by ``what``, None: the paper's
+    controllers); returns their file names, ``{stem}_{kind}_...``."""
+    names = []
+    for t in shown:
+        for dm in dms:
+            name = f"{stem}_{kind}_{t}_dm{dm:g}.{fig_format}"
+            response_figure({c: series[(c, t, dm)] for c in labels},
+                            f"{what + ', ' if what else ''}{kind} plant, {t}, dm = {dm:g} kg", out / name)
+            names.append(name)
+    for dm in dms:
+        name = f"{stem}_{kind}_criteria_dm{dm:g}.{fig_format}"
+        criteria_bars(rows, dm, f"{what or 'criteria'} over T1-T4, {kind} plant, dm = {dm:g} kg", out / name)
+        names.append(name)
+    return names
+
+
 def section_results(tasks, params, out, *, dms, fig_format="png") -> dict:
     """The results of :func:`section_tasks` as a dict with ``rows_e``, ``rows_r`` (the
     metric rows of the new laws), ``sens``, ``cap``, ``cap_traj``, ``eig``, ``figures``,
@@ -120,17 +140,8 @@ def section_results(tasks, params, out, *, dms, fig_format="png") -> dict:
     rows_r, series_r = joined_study(tasks["study"]["rigid"])
     figures = []
     for kind, series, rows in (("elastic", series_e, rows_e), ("rigid", series_r, rows_r)):
-        for t in ("T1", "T3"):
-            for dm in dms:
-                name = f"fig_elastic_aware_{kind}_{t}_dm{dm:g}.{fig_format}"
-                response_figure({c: series[(c, t, dm)] for c in names},
-                                f"elastic-aware laws, {kind} plant, {t}, dm = {dm:g} kg", out / name)
-                figures.append(name)
-        for dm in dms:
-            name = f"fig_elastic_aware_{kind}_criteria_dm{dm:g}.{fig_format}"
-            criteria_bars(rows, dm, f"elastic-aware laws over T1-T4, {kind} plant, dm = {dm:g} kg",
-                          out / name)
-            figures.append(name)
+        figures += study_figures(out, kind, series, rows, names, ("T1", "T3"), dms,
+                                 stem="fig_elastic_aware", what="elastic-aware laws", fig_format=fig_format)
     sens = []
     for zeta, meas, b_t, task in tasks["sens"]:
         rows = rows_e if task is None else joined_study(task)[0]

@@ -43,7 +43,7 @@ from ..controllers import (
     DEFAULT_OMEGA, DEFAULT_SWITCHING_GAIN, PAPER_CONTROLLERS as CONTROLLERS, design_measurement,
     make_controller, payload_demand,
 )
-from ..io._plotting import capacity_figure, check_format, criteria_bars, response_figure
+from ..io._plotting import capacity_figure, check_format
 from ..model._params import Params, paper_params
 from ..plants._modes import modes
 from ..sim._batch import batch_devices
@@ -51,7 +51,9 @@ from ..sim._closedloop import linearised_eigenvalues
 from ..sim._workers import DeviceWorkers
 from ..trajectories._trajectories import PAPER_TRAJECTORIES
 from ._capacity import payload_capacity
-from ._elastic_study import joined_study, n_rollouts, section_lines, section_results, section_tasks
+from ._elastic_study import (
+    joined_study, n_rollouts, section_lines, section_results, section_tasks, study_figures,
+)
 from ._runs import study, with_zeta as _with_zeta
 from ._simulate import make_plant
 from ._table import CRITERIA_TYPES, typed_frame
@@ -260,16 +262,8 @@ def reproduce(out_dir="results/reproduce", params: Params | None = None, *, prog
         figures = []
         for kind, series, rows in (("elastic", series_e, rows_e), ("rigid", series_r, rows_r)):
             labels = ctrls + [n + TUNED_SUFFIX for n in tuned[kind]]
-            for t in ("T1", "T2"):
-                for dm in dms:
-                    name = f"fig_{kind}_{t}_dm{dm:g}.{fig_format}"
-                    response_figure({c: series[(c, t, dm)] for c in labels},
-                                    f"{kind} plant, {t}, dm = {dm:g} kg", out / name)
-                    figures.append(name)
-            for dm in dms:
-                name = f"fig_{kind}_criteria_dm{dm:g}.{fig_format}"
-                criteria_bars(rows, dm, f"criteria over T1-T4, {kind} plant, dm = {dm:g} kg", out / name)
-                figures.append(name)
+            figures += study_figures(out, kind, series, rows, labels, ("T1", "T2"), dms, stem="fig",
+                                     fig_format=fig_format)
         # Beyond the paper: the elastic-aware laws (measurement both), their own section
         sec = section_results(sec_tasks, params, out, dms=dms, fig_format=fig_format)
         _write_csv(out / "metrics.csv", rows_e + sec["rows_e"], METRIC_COLUMNS + ["t_end"])
