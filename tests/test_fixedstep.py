@@ -87,7 +87,11 @@ def test_batch_last_field_equals_member_field(case, traj):
                 t, (z[:nx], z[nx:nx + nc], z[nx + nc:]))
             return jnp.concatenate([dx, dc, dcost])
 
-        want = np.asarray(jax.vmap(member)(plants, gains, trs, jnp.asarray(Z)))
+        # Op by op: compiled, every case and time was a program of its own (1.9 s a
+        # case), eager it takes 0.25 s; the two fields' equations are compared here, not
+        # XLA's fusions of them.
+        with jax.disable_jit():
+            want = np.asarray(jax.vmap(member)(plants, gains, trs, jnp.asarray(Z)))
         loop = bj.ClosedLoop(plants, ctrl, gains, trs)
         rows = tuple(jnp.asarray(Z[:, i]) for i in range(Z.shape[1]))
         dx, dc, dcost = loop.field(loop.prepare(), t, rows[:nx], rows[nx:nx + nc])

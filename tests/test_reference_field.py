@@ -109,7 +109,8 @@ def test_library_field_equals_reference_field(case, kind):
         dx, dc, dcost = loop.vector_field(t, (z[:nx], z[nx:nx + nc], z[nx + nc:]), None)
         return jnp.concatenate([dx, dc, dcost])
 
-    want = np.asarray(jax.vmap(library)(jnp.asarray(T), jnp.asarray(Z)))
+    with jax.disable_jit():  # op by op: no program compiled per case (0.8 s each)
+        want = np.asarray(jax.vmap(library)(jnp.asarray(T), jnp.asarray(Z)))
     field = rm.closed_loop_field(ref_plant, rm.Controller(cname, PARAMS.as_dict(), sign),
                                  gains_np, ref_traj)
     got = field(T, Z.T).T
