@@ -409,7 +409,7 @@ def test_the_first_step_is_the_measurements_gradient(elastic_problem, tmp_path, 
 
 def test_the_reference_tolerance_asked_for_is_the_reference_solver(problem):
     # the rigid plant's default gradient tolerance is the reference's: the same solver,
-    # not a copy whose absolute tolerance differs in its last bit (another program)
+    # not a copy whose absolute tolerance differs in its last bit
     obj = problem.objective
     assert tu.TuneConfig(plant="rigid").gradient_tolerance() == obj.solver.rtol
     assert obj.gradient_solver("reverse", obj.solver.rtol) == obj.gradient_solver("reverse")

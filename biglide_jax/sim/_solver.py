@@ -49,6 +49,15 @@ SOLVERS = {
 DIFFERENTIATIONS = ("reverse", "forward")
 
 
+def _tolerance(value):
+    """A number as ``np.float64``: still a ``float`` to Python, but an array leaf to
+    ``equinox.filter_jit``, so a tolerance is an argument of the compiled program rather
+    than a constant in it. Anything else is left for the check to refuse."""
+    if isinstance(value, (int, float, np.floating)) and not isinstance(value, bool):
+        return np.float64(value)
+    return value
+
+
 class SolverConfig(eqx.Module):
     """How the closed loop is integrated. ``dt`` set: fixed steps; otherwise adaptive.
 
@@ -56,11 +65,17 @@ class SolverConfig(eqx.Module):
     under 0.1 % (``tests/test_closedloop.py`` halves them and checks). ``differentiation``
     is how automatic differentiation goes through a diffrax solve: ``"reverse"``
     (recursive checkpointing) or ``"forward"`` (forward mode, cheaper for a few gains).
+
+    The tolerances are traced, the other settings static: one compiled program serves
+    every ``rtol`` and ``atol`` of a solve (the tuner's gradient at the reference's
+    tolerance and at its looser one, a convergence check's halved tolerances), where a
+    constant tolerance made each its own compilation (12 s for an elastic forward-mode
+    gradient; BENCHMARKS.md, log row 79).
     """
 
     solver: str = eqx.field(static=True, default="tsit5")
-    rtol: float = eqx.field(static=True, default=1e-7)
-    atol: float = eqx.field(static=True, default=1e-10)
+    rtol: float = eqx.field(converter=_tolerance, default=1e-7)
+    atol: float = eqx.field(converter=_tolerance, default=1e-10)
     dt: float | None = eqx.field(static=True, default=None)
     max_steps: int = eqx.field(static=True, default=20000)
     differentiation: str = eqx.field(static=True, default="reverse")
@@ -73,8 +88,9 @@ class SolverConfig(eqx.Module):
                               f"{', '.join(DIFFERENTIATIONS)}")
         for name in ("rtol", "atol"):
             tol = getattr(self, name)
-            if not (isinstance(tol, (int, float)) and 0.0 < tol < 1.0):
-                raise ConfigError(f"{name} = {tol!r} must be a number in (0, 1)")
+            if not (isinstance(tol, float) and 0.0 < tol < 1.0):
+                shown = float(tol) if isinstance(tol, float) else repr(tol)
+                raise ConfigError(f"{name} = {shown} must be a number in (0, 1)")
         if self.solver in ("rk4", "heun") and self.dt is None:
             raise ConfigError(f"solver {self.solver!r} needs a fixed step dt")
         if self.dt is not None and not self.dt > 0:

@@ -357,7 +357,8 @@ class Objective:
         """The adaptive gradient's solver: this objective's (the reference path's) in
         ``mode``, at relative tolerance ``rtol`` where given and different (the absolute
         one scaled with it: a scaled copy of an equal tolerance would differ in its last
-        bit, and be another program to compile)."""
+        bit). Every tolerance runs in the same compiled program (the tolerances are
+        traced: :class:`~biglide_jax.SolverConfig`)."""
         same = rtol is None or rtol == self.solver.rtol
         tol = {} if same else dict(rtol=rtol, atol=self.solver.atol * (rtol / self.solver.rtol))
         return dataclasses.replace(self.solver, differentiation=mode, **tol)
