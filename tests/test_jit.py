@@ -112,10 +112,10 @@ def test_the_closed_loop_term_traced_once_gives_the_same_step_bit_for_bit():
 
 def test_one_program_serves_every_tolerance_and_each_is_used():
     """``SolverConfig``'s tolerances are traced leaves (``np.float64``: a float to
-    Python, an array to ``filter_jit``): a solve compiled once runs at any rtol/atol, and
-    the tolerance given is the one the step control uses (looser: fewer steps and a
-    larger error against a tight solve; a second program at the looser tolerance agrees
-    bit for bit)."""
+    Python, an array to ``filter_jit``): a solve compiled once runs at any rtol/atol,
+    the tolerance given is the one the step control uses (the looser, the larger the
+    error against a tight solve), and its numbers are those of a program with that
+    tolerance as a constant, bit for bit."""
     p = bj.paper_params()
     ctrl = bj.make_controller("smc-bs", p)
     move = bj.Quintic((-0.03, 0.03), (0.02, 0.045), 0.2, 0.3)
@@ -130,13 +130,14 @@ def test_one_program_serves_every_tolerance_and_each_is_used():
 
     program = _jit.filter_jit(solve)
     loose, tight, tighter = (bj.SolverConfig(rtol=r, atol=r * 1e-3) for r in (1e-4, 1e-8, 1e-11))
-    assert isinstance(loose.rtol, float) and loose.rtol == 1e-4 and hash(loose) == hash(bj.SolverConfig(rtol=1e-4, atol=1e-4 * 1e-3))
+    assert isinstance(loose.rtol, float) and loose.rtol == 1e-4
+    assert hash(loose) == hash(bj.SolverConfig(rtol=1e-4, atol=1e-4 * 1e-3))
     got = {s.rtol: [np.asarray(v) for v in program(s)] for s in (loose, tight, tighter)}
     assert len(traces) == 1  # one trace, one compilation, for the three tolerances
     # the ISV (the IAE of this run converges more slowly: its error is a few um)
     err = {r: np.max(np.abs(got[r][1] - got[1e-11][1]) / got[1e-11][1]) for r in (1e-4, 1e-8)}
     assert err[1e-4] > 100 * err[1e-8] and err[1e-8] < 1e-7, err
-    # the same numbers as a program of its own at that tolerance
+    # the same numbers as a program with the tolerance a constant (closed over)
     alone = jax.jit(lambda: solve(loose))()
     for a, b in zip(alone, got[1e-4]):
         np.testing.assert_array_equal(np.asarray(a), b)
