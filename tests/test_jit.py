@@ -1,5 +1,11 @@
 """The library's compilation (``biglide_jax.sim._jit``): options of XLA set per program."""
 
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
 import jax
 import numpy as np
 import pytest
@@ -141,3 +147,42 @@ def test_one_program_serves_every_tolerance_and_each_is_used():
     alone = jax.jit(lambda: solve(loose))()
     for a, b in zip(alone, got[1e-4]):
         np.testing.assert_array_equal(np.asarray(a), b)
+
+
+DEVICES_SCRIPT = textwrap.dedent("""
+    import json, sys
+    import jax, jax.numpy as jnp, numpy as np
+    jax.config.update("jax_compilation_cache_dir", sys.argv[1])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    from jax._src import monitoring
+    from biglide_jax.sim import _jit
+    events = []
+    monitoring.register_event_listener(lambda name, **kw: events.append(name))
+    program = _jit.jit(lambda x: jnp.sin(x) * jnp.exp(-x) + jnp.tanh(3.0 * x))
+    x = np.linspace(-2.0, 2.0, 64)
+    out = {}
+    for dev in jax.devices():
+        del events[:]
+        y = program(jax.device_put(x, dev))
+        out[dev.id] = {"hits": events.count("/jax/compilation_cache/cache_hits"),
+                       "misses": events.count("/jax/compilation_cache/cache_misses"),
+                       "on": [d.id for d in y.devices()], "y": np.asarray(y).tolist()}
+    print(json.dumps(out))
+""")
+
+
+def test_a_program_compiled_for_one_cpu_device_is_loaded_for_the_other(tmp_path):
+    # Two CPU devices in a process of their own, with a cache of its own: device 0
+    # compiles, device 1 loads that executable (sim/_jit.share_executables_across_devices),
+    # runs it on device 1 and gets the same numbers. JAX's own key, which holds the
+    # device assignment on CPU, would compile it again (a miss on device 1).
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    proc = subprocess.run([sys.executable, "-c", DEVICES_SCRIPT, str(tmp_path)], env=env,
+                          capture_output=True, text=True, timeout=300, check=True)
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    first, second = out["0"], out["1"]
+    assert first["hits"] == 0 and first["misses"] >= 1  # with the probe of XLA's options
+    assert (second["hits"], second["misses"]) == (1, 0)
+    assert first["on"] == [0] and second["on"] == [1]
+    assert second["y"] == first["y"]

@@ -16,6 +16,14 @@ Two choices, made once here for every program the library compiles:
   (``compiler_options=None``), as is the tuner's objective (11 % slower with it). The
   option is set per program (``jax.jit``'s ``compiler_options``), so the user's process
   and ``XLA_FLAGS`` are left alone; an XLA that does not know it compiles without it.
+- **One executable for every CPU device.** The engine runs each program on every CPU
+  device (one per core), and JAX compiles a program once per device: its persistent
+  cache's key holds the device assignment on CPU (on GPU it does not). XLA's CPU code
+  does not depend on which device runs it, so :func:`share_executables_across_devices`
+  leaves the assignment out of the key on CPU, as JAX does on GPU: a program compiled
+  for device 0 is loaded, with device 1's options, from the cache for device 1. An
+  elastic smc-bs pass of 64 members compiled in 3.8 s on device 1 without it and loaded
+  in 0.29 s with it, its numbers equal bit for bit (BENCHMARKS.md, log row 80).
 - **No wait for the result.** ``equinox.filter_jit`` blocks until each call's result is
   ready (so that its runtime errors surface at the call), which serialises the calls the
   drivers dispatch to one device after another: a batch split over the two CPU devices
@@ -30,10 +38,16 @@ Their traces are kept between runs too, beside JAX's compilation cache
 
 from __future__ import annotations
 
+import copy
 import functools
 
 import equinox as eqx
 import jax
+import numpy as np
+# JAX's persistent-cache key, which share_executables_across_devices wraps (private: JAX
+# offers no public setting for it)
+from jax._src import cache_key as _cache_key
+from jax._src.lib import xla_client as _xla_client
 
 from ._traced import Store, eligible, join
 
@@ -60,6 +74,35 @@ def xla_options(compiler_options: tuple | None) -> dict | None:
     return accepted_options(compiler_options) if compiler_options else None
 
 
+@functools.cache
+def share_executables_across_devices() -> bool:
+    """Key JAX's persistent compilation cache without the device assignment on CPU, so
+    that a program compiled for one CPU device is loaded from the cache for the others
+    (module docstring). The executable is loaded with the options of the device asked
+    for, as JAX does on GPU, where it strips the assignment from the key itself.
+
+    Installed once per process, at the first call of a library program; only the key
+    changes, and only while the cache is on. Returns False (and changes nothing) where
+    this JAX's cache module has no ``get``."""
+    original = getattr(_cache_key, "get", None)
+    if original is None or getattr(original, "_biglide_shared", False):
+        return original is not None
+
+    @functools.wraps(original)
+    def get(module, devices, compile_options, backend, *args, **kwargs):
+        assignment = getattr(compile_options, "device_assignment", None)
+        if getattr(backend, "platform", None) == "cpu" and assignment is not None:
+            compile_options = copy.deepcopy(compile_options)  # the compiler keeps the original
+            shape = (assignment.replica_count(), assignment.computation_count())
+            compile_options.device_assignment = _xla_client.DeviceAssignment.create(
+                np.arange(shape[0] * shape[1]).reshape(shape))
+        return original(module, devices, compile_options, backend, *args, **kwargs)
+
+    get._biglide_shared = True
+    _cache_key.get = get
+    return True
+
+
 def jit(fn, *, compiler_options: tuple | None = REGION_COPIES, **jit_kwargs):
     """``jax.jit(fn, **jit_kwargs)`` compiled with the accepted part of
     ``compiler_options`` (``(name, value)`` pairs; ``None``: XLA's defaults). The program
@@ -67,6 +110,7 @@ def jit(fn, *, compiler_options: tuple | None = REGION_COPIES, **jit_kwargs):
 
     @functools.cache
     def compiled():
+        share_executables_across_devices()
         return jax.jit(fn, compiler_options=xla_options(compiler_options), **jit_kwargs)
 
     @functools.wraps(fn)
@@ -92,6 +136,7 @@ def filter_jit(fn, *, compiler_options: tuple | None = REGION_COPIES):
 
     @functools.wraps(fn)
     def call(*args, **kwargs):
+        share_executables_across_devices()  # before a stored program is compiled, too
         split = _split(args, kwargs)
         if store is not None:  # a program traced by an earlier run (sim/_traced.py)
             out = store.run(*split, _TRACED)
