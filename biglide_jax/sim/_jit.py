@@ -1,6 +1,6 @@
 """Compilation of the batch programs: :func:`jit` and :func:`filter_jit`.
 
-Two choices, made once here for every program the library compiles:
+Three choices, made once here for every program the library compiles:
 
 - **XLA's copy insertion with region analysis**
   (``xla_cpu_copy_insertion_use_region_analysis``, :data:`REGION_COPIES`). A solve is a
