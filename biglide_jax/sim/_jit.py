@@ -74,16 +74,15 @@ def xla_options(compiler_options: tuple | None) -> dict | None:
     return accepted_options(compiler_options) if compiler_options else None
 
 
-@functools.cache
 def share_executables_across_devices() -> bool:
     """Key JAX's persistent compilation cache without the device assignment on CPU, so
     that a program compiled for one CPU device is loaded from the cache for the others
     (module docstring). The executable is loaded with the options of the device asked
     for, as JAX does on GPU, where it strips the assignment from the key itself.
 
-    Installed once per process, at the first call of a library program; only the key
-    changes, and only while the cache is on. Returns False (and changes nothing) where
-    this JAX's cache module has no ``get``."""
+    Installed when this module is imported (a second call changes nothing); only the
+    key changes, and only while the cache is on. Returns False (and changes nothing)
+    where this JAX's cache module has no ``get``."""
     original = getattr(_cache_key, "get", None)
     if original is None or getattr(original, "_biglide_shared", False):
         return original is not None
@@ -103,6 +102,9 @@ def share_executables_across_devices() -> bool:
     return True
 
 
+share_executables_across_devices()  # no backend is started: only a function is replaced
+
+
 def jit(fn, *, compiler_options: tuple | None = REGION_COPIES, **jit_kwargs):
     """``jax.jit(fn, **jit_kwargs)`` compiled with the accepted part of
     ``compiler_options`` (``(name, value)`` pairs; ``None``: XLA's defaults). The program
@@ -110,7 +112,6 @@ def jit(fn, *, compiler_options: tuple | None = REGION_COPIES, **jit_kwargs):
 
     @functools.cache
     def compiled():
-        share_executables_across_devices()
         return jax.jit(fn, compiler_options=xla_options(compiler_options), **jit_kwargs)
 
     @functools.wraps(fn)
@@ -136,7 +137,6 @@ def filter_jit(fn, *, compiler_options: tuple | None = REGION_COPIES):
 
     @functools.wraps(fn)
     def call(*args, **kwargs):
-        share_executables_across_devices()  # before a stored program is compiled, too
         split = _split(args, kwargs)
         if store is not None:  # a program traced by an earlier run (sim/_traced.py)
             out = store.run(*split, _TRACED)
