@@ -19,6 +19,7 @@ but for one short run on the elastic plant (three tuning steps that lower the ob
 from __future__ import annotations
 
 import json
+import re
 
 import jax
 import jax.numpy as jnp
@@ -605,6 +606,30 @@ def test_reproduce_runs_on_device_workers_as_it_runs_alone():
     # no workers: the task runs in the caller's thread when its result is asked for
     lazy = DeviceWorkers().submit(task, "rigid")
     assert len(seen) == 3 and lazy.result()[0] == alone[0] and len(seen) == 4
+
+
+def test_studies_without_figures_run_the_program_of_the_one_with_them(caplog):
+    """On the adaptive engine a study without time series (the sensitivity study) and a
+    payload-capacity search run the compiled program of the study with them
+    (``studies/_runs.saved_samples``): nothing is traced or compiled again, and the rows
+    are those of the study with series, bit for bit."""
+    from biglide_jax.studies._capacity import payload_capacity
+    p = bj.paper_params()
+    trajs, dms = ["T1", "T2"], [0.0, 0.816]
+    with_series, series = rp.study(p, "rigid", ["smc-bs"], trajs, dms)
+    assert set(series) == {("smc-bs", t, dm) for t in trajs for dm in dms}
+    ctrl = bj.make_controller("smc-bs", p)
+    gains = {t: ctrl.default_gains(bj.DEFAULT_OMEGA, bj.paper_trajectory(t).start) for t in trajs}
+    with jax.log_compiles(True), caplog.at_level("WARNING"):
+        caplog.clear()
+        rows, none = rp.study(p, "rigid", ["smc-bs"], trajs, dms, n_save=0, engine="adaptive")
+        cap = payload_capacity(p, "rigid", "smc-bs", dm_max=0.816, iters=1, gains=gains,
+                               engine="adaptive")
+    # the library's programs are jax.jit's "call" (sim/_jit.py) or "flat" (sim/_traced.py)
+    compiled = [r.getMessage() for r in caplog.records if re.search(r"\b(call|flat)\b", r.getMessage())]
+    assert compiled == [], compiled
+    assert none == {} and rows == with_series
+    assert set(cap) == set(trajs)
 
 
 def test_config_is_validated():

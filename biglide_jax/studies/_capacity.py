@@ -10,6 +10,7 @@ from ..sim._engine import run_members
 from ..sim._closedloop import SolverConfig
 from ..trajectories._trajectories import PAPER_TRAJECTORIES, paper_trajectory
 from ..plants._registry import make_plants
+from ._runs import saved_samples
 
 
 def payload_capacity(params, kind, name, *, dm_max, iters=6, measurement="link",
@@ -56,7 +57,7 @@ def payload_capacities(params, kind, name, searches, *, iters=6, measurement="li
     def stable(dms):
         plants = make_plants(params, kind, dms, measurement=measurement)
         out = run_members(plants, ctrl, gains_2, trajs_2, engine=engine,
-                          progress=progress, solver=solver)
+                          progress=progress, solver=solver, n_save=saved_samples(0, engine))
         if counter is not None:
             counter[0] += 2 * n
         return out["failure"] == 0

@@ -9,10 +9,23 @@ from ..plants._modes import calibrate_damping
 from ..plants._registry import make_plants
 from ..sim._batch import criteria_rows, stack
 from ..sim._closedloop import SolverConfig
-from ..sim._engine import run_members
+from ..sim._engine import as_engine, run_members
 from ..trajectories._trajectories import paper_trajectory
 
 N_SAVE = 201  # samples of each plotted time series
+
+
+def saved_samples(n_save: int, engine) -> int:
+    """The samples of the time series a study's runs compute: ``n_save``, or :data:`N_SAVE`
+    on the adaptive engine, where none may be wanted.
+
+    On the adaptive path a run that saves a series and one that does not are two compiled
+    programs (each several seconds to trace and compile), while saving 201 samples of a
+    run costs little, and no number: diffrax interpolates the saved samples within its
+    steps, so the steps and the criteria are those of the run without them. So a study
+    without figures, the sensitivity study or a payload-capacity search, runs the program
+    of the study with them (BENCHMARKS.md, log row 82)."""
+    return N_SAVE if as_engine(engine).kind == "adaptive" else n_save
 
 
 def with_zeta(params: Params, zeta: float) -> Params:
@@ -40,7 +53,7 @@ def study(params, kind, controllers, trajectories, dms, *, measurement=None, gai
         meas = design_measurement(name) if measurement is None else measurement
         plants = make_plants(params, kind, [dm for _, dm in members], measurement=meas)
         g = [gains[name] if gains else ctrl.default_gains(omega, tr.start) for tr in trajs]
-        out = run_members(plants, ctrl, stack(g), stack(trajs), n_save=n_save,
+        out = run_members(plants, ctrl, stack(g), stack(trajs), n_save=saved_samples(n_save, engine),
                           progress=progress, solver=solver, engine=engine)
         for i, ((t, dm), row) in enumerate(zip(members, criteria_rows(out))):
             rows.append(dict(controller=name, trajectory=t, dm=dm, **row))
