@@ -24,7 +24,7 @@ def saved_samples(n_save: int, engine) -> int:
     run costs little, and no number: diffrax interpolates the saved samples within its
     steps, so the steps and the criteria are those of the run without them. So a study
     without figures, the sensitivity study or a payload-capacity search, runs the program
-    of the study with them (BENCHMARKS.md, log row 82)."""
+    of the study with them (BENCHMARKS.md, log row 83)."""
     return N_SAVE if as_engine(engine).kind == "adaptive" else n_save
 
 
