@@ -17,6 +17,9 @@ The public functions of the library keep the user's layout (component *last*,
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
+
 import jax
 import jax.numpy as jnp
 
@@ -66,8 +69,12 @@ def _once_primal(r):
 @_once_primal.def_vmap
 def _once_batched(axis_size, in_batched, r):
     if axis_size > 1:
-        r = r / (1.0 + 0.0 * r)
+        r = _materialised(r)
     return r, in_batched[0]
+
+
+def _materialised(r):
+    return r / (1.0 + 0.0 * r)
 
 
 @jax.custom_jvp
@@ -80,8 +87,39 @@ def _once_jvp(primals, tangents):
     return _once(primals[0]), tangents[0]
 
 
+@jax.custom_jvp
+def _divided(r):
+    return _materialised(r)
+
+
+@_divided.defjvp
+def _divided_jvp(primals, tangents):
+    return _divided(primals[0]), tangents[0]
+
+
+# Set while the batch-last driver traces its field (sim/_fixedstep.py): its rows are
+# ``(B,)`` arrays outside any vmap, where the shared values of the field are recomputed
+# in every kernel unless materialised (BENCHMARKS.md, log row 84). A trace-time switch,
+# read by computed_once only.
+_BATCH_LAST = contextvars.ContextVar("biglide_batch_last_rows", default=False)
+
+
+@contextlib.contextmanager
+def batch_last_rows():
+    """Within it, :func:`computed_once` materialises unvmapped rows too: the batch-last
+    driver traces its field in it, where every row is a whole batch."""
+    token = _BATCH_LAST.set(True)
+    try:
+        yield
+    finally:
+        _BATCH_LAST.reset(token)
+
+
+
 def computed_once(rs):
-    """The rows ``rs`` (any pytree of arrays), their finite values unchanged, computed once.
+    """The rows ``rs`` (any pytree of arrays), their finite values unchanged, computed once
+    where they hold a batch: under ``jax.vmap`` of more than one member, and in the
+    batch-last driver's field (:func:`batch_last_rows`).
 
     XLA's CPU fusion recomputes a chain of cheap elementwise operations inside every
     kernel that consumes it (it duplicates producers freely unless they are "expensive",
@@ -92,5 +130,8 @@ def computed_once(rs):
     ``optimization_barrier`` does not: XLA's CPU pipeline removes it before fusion). The
     derivative is the identity (a custom JVP). On one member it is the identity (see
     ``_once_primal``). A non-finite value becomes NaN, which is
-    still a non-finite state to the failure bits. Measured in BENCHMARKS.md, log row 50."""
+    still a non-finite state to the failure bits. Measured in BENCHMARKS.md, log rows 50
+    and 84."""
+    if _BATCH_LAST.get():
+        return jax.tree.map(lambda r: _divided(r) if jnp.issubdtype(jnp.result_type(r), jnp.floating) else r, rs)
     return jax.tree.map(lambda r: _once(r) if jnp.issubdtype(jnp.result_type(r), jnp.floating) else r, rs)

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._errors import ConfigError, GainError
-from .._rows import each, pair, rows, stack_rows, unpair
+from .._rows import computed_once, each, pair, rows, stack_rows, unpair
 from ..model._dynamics import inverse_dynamics_rows, linkage
 from ..model._kinematics import strut
 from ..model._params import Params, as_jnp
@@ -42,7 +42,8 @@ def computed_force(L, meas, acc):
     """Gamma = M(P^) acc + N(P^, dP^): the nominal model's inverse dynamics at the measured
     pose (computed torque, and both sliding mode laws)."""
     y = meas.P[1]
-    return inverse_dynamics_rows(L, y, meas.dP[1], strut(L.a2, y), acc)
+    # each component of acc is read by both components of the force
+    return inverse_dynamics_rows(L, y, meas.dP[1], strut(L.a2, y), computed_once(acc))
 
 
 class Gains(eqx.Module):

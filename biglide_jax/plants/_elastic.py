@@ -17,7 +17,7 @@ import equinox as eqx
 import jax.numpy as jnp
 
 from .._errors import ConfigError
-from .._rows import each, rows, unpair
+from .._rows import computed_once, each, rows, unpair
 from ..model._dynamics import forward_dynamics_rows, linkage, nonlinear_forces, operational_inertia
 from ..model._kinematics import (
     dgm_rows, igm, igm_rows, joint_velocity_rows, operational_velocity_rows, strut,
@@ -72,7 +72,8 @@ class ElasticPlant(AbstractPlant):
     def field(self, k, x, force):
         P, dqa, dP = x[2:4], x[4:6], x[6:8]
         geo, q, dq = self._link(k, x)
-        gt = self._spring(k, x, q, dq)
+        # read by both carts' and both link accelerations
+        gt = computed_once(self._spring(k, x, q, dq))
         applied = each(lambda F, v, g: F - k["b"] * v - g, force, dqa, gt)
         law = FRICTION_LAWS[self.friction]
         if law is None:

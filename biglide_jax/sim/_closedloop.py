@@ -113,8 +113,8 @@ class ClosedLoop(eqx.Module):
         :func:`~biglide_jax._rows.computed_once`. diffrax's per-member terms ask for it:
         under ``jax.vmap`` XLA otherwise recomputes the force and the measurement inside
         every kernel that reads them (1.5x the time of a vmapped solve at 64 members).
-        The batch-last driver does not (there the extra divisions cost more than they
-        save: BENCHMARKS.md, log row 50)."""
+        The batch-last driver asks for it too, since its values are computed once there as
+        well (BENCHMARKS.md, log rows 50 and 84)."""
         keep = computed_once if once else (lambda v: v)
         ref = keep(self.trajectory.sample(k["trajectory"], t))
         meas = keep(self.plant.sense(k["plant"], t, x))

@@ -33,7 +33,7 @@ import numpy as np
 
 from .._errors import ConfigError
 from .._failure import FLAG_NONFINITE, FLAG_SOLVER
-from .._rows import rows, stack_rows
+from .._rows import batch_last_rows, computed_once, rows, stack_rows
 from ._adjoint import ADJOINTS, scan_steps
 from ._batch import vmap_layout, vmap_members
 from ._closedloop import ClosedLoop, Rollout, initial_state, rollout
@@ -194,9 +194,14 @@ class _Loop:
         # Not _jit.traced_once, as diffrax's terms are: this driver's trace is short (0.2 s
         # a pass), and inside the continuous adjoint's custom_vjp the nested program leaked
         # a tracer of the tuner's fast gradient (UnexpectedTracerError; log row 77).
-        z = rows(Z)
-        n_x, n_c = self.n_x, self.n_c
-        dx, dc, dcost = self.loop.field(coef, t, z[:n_x], z[n_x:n_x + n_c])
+        # The stage state, the measurement, the force and the values the plant's and the
+        # controller's rows share are each computed once (_rows.computed_once): XLA would
+        # otherwise recompute them inside every kernel that reads them, which made a
+        # Tsit5 step of 256 members cost twice as much (BENCHMARKS.md, log row 84).
+        with batch_last_rows():
+            z = rows(computed_once(Z))
+            n_x, n_c = self.n_x, self.n_c
+            dx, dc, dcost = self.loop.field(coef, t, z[:n_x], z[n_x:n_x + n_c], once=True)
         return stack_rows(dx + dc + dcost).astype(Z.dtype)
 
     def flags_of(self, coef, Z):
