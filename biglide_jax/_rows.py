@@ -77,24 +77,16 @@ def _materialised(r):
     return r / (1.0 + 0.0 * r)
 
 
-@jax.custom_jvp
-def _once(r):
-    return _once_primal(r)
+def _identity_derivative(fn):
+    """``fn`` (the identity on finite values) with the identity as its derivative."""
+    wrapped = jax.custom_jvp(fn)
+    wrapped.defjvp(lambda primals, tangents: (wrapped(primals[0]), tangents[0]))
+    return wrapped
 
 
-@_once.defjvp
-def _once_jvp(primals, tangents):
-    return _once(primals[0]), tangents[0]
-
-
-@jax.custom_jvp
-def _divided(r):
-    return _materialised(r)
-
-
-@_divided.defjvp
-def _divided_jvp(primals, tangents):
-    return _divided(primals[0]), tangents[0]
+_once = _identity_derivative(_once_primal)
+# In the batch-last driver's field every row is a whole batch, with no vmap to say so.
+_once_batch_last = _identity_derivative(_materialised)
 
 
 # Set while the batch-last driver traces its field (sim/_fixedstep.py): its rows are
@@ -115,7 +107,6 @@ def batch_last_rows():
         _BATCH_LAST.reset(token)
 
 
-
 def computed_once(rs):
     """The rows ``rs`` (any pytree of arrays), their finite values unchanged, computed once
     where they hold a batch: under ``jax.vmap`` of more than one member, and in the
@@ -132,6 +123,8 @@ def computed_once(rs):
     ``_once_primal``). A non-finite value becomes NaN, which is
     still a non-finite state to the failure bits. Measured in BENCHMARKS.md, log rows 50
     and 84."""
-    if _BATCH_LAST.get():
-        return jax.tree.map(lambda r: _divided(r) if jnp.issubdtype(jnp.result_type(r), jnp.floating) else r, rs)
-    return jax.tree.map(lambda r: _once(r) if jnp.issubdtype(jnp.result_type(r), jnp.floating) else r, rs)
+    if _BATCH_LAST.get():  # a value shared by the batch (a scalar row) has nothing to save
+        once = lambda r: _once_batch_last(r) if jnp.ndim(r) > 0 else r
+    else:
+        once = _once
+    return jax.tree.map(lambda r: once(r) if jnp.issubdtype(jnp.result_type(r), jnp.floating) else r, rs)
