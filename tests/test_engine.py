@@ -12,6 +12,8 @@ easy members only).
 
 from __future__ import annotations
 
+import dataclasses
+
 import equinox as eqx
 import jax
 import numpy as np
@@ -47,6 +49,13 @@ def _run_both(plants, ctrl, gains, trajs, start="equilibrium"):
     out = run_members(*args, start=start)
     ref = bj.run_stacked(*args, start=start, solver=TIGHT)
     return out, ref
+
+
+def _fixed_runs(args, dts):
+    """The criteria of stacked members at each fixed step of ``dts`` (as the checks read them)."""
+    runs = (jax.tree.map(np.asarray, eqx.filter_jit(bj.batched_rollout)(
+        *args, in_axes=0, solver=bj.SolverConfig(dt=dt))) for dt in dts)
+    return [{k: getattr(r, k) for k in ("iae", "isv", "failure", "t_end")} for r in runs]
 
 
 @pytest.fixture(scope="module")
@@ -93,9 +102,7 @@ def test_a_near_miss_is_verified_at_the_base_step_by_the_second_check():
                     (g0.k * np.array([0.9811327868458185, 0.9849713310599826]),
                      g0.beta * np.array([1.0068249765877453, 1.00588758046297])))
     args = (bj.stack([bj.ElasticPlant(P06, 0.0)]), ctrl, bj.stack([g]), bj.stack([T1]))
-    runs = [jax.tree.map(np.asarray, eqx.filter_jit(bj.batched_rollout)(
-        *args, in_axes=0, solver=bj.SolverConfig(dt=dt))) for dt in (2e-3, 4e-3)]
-    fine, coarse = ({k: getattr(r, k) for k in ("iae", "isv", "failure", "t_end")} for r in runs)
+    fine, coarse = _fixed_runs(args, (2e-3, 4e-3))
     ok, ratio = step_doubling_check(fine, coarse, CONTRACT)
     assert not ok[0] and 1.0 < ratio[0] <= 2.0
     out, ref = _run_both([bj.ElasticPlant(P06, 0.0)], ctrl, [g], [T1])
@@ -186,11 +193,45 @@ def test_a_sensitive_run_is_not_accepted_on_two_steps_that_agree_and_are_wrong()
     out = run_members(*args)
     _assert_meets_contract(out, ref, "sensitive run")
     assert out["engine"][0] != 0
-    # without the margin it is accepted at the base step, outside the contract
-    plain = run_members(*args, engine=Engine(contract=AccuracyContract(margin=1.0)))
-    assert plain["engine"][0] == 0
+    # without the margin the first check accepts its 2 ms run, outside the contract
+    fine, coarse = _fixed_runs(args, (2e-3, 4e-3))
+    assert step_doubling_check(fine, coarse, AccuracyContract(margin=1.0))[0][0]
     with pytest.raises(AssertionError):
-        _assert_meets_contract(plain, ref, "sensitive run, no margin")
+        _assert_meets_contract(fine, ref, "2 ms run")
+    # and the second check, required of every member the first accepts, refuses it even then
+    plain = run_members(*args, engine=Engine(contract=AccuracyContract(margin=1.0)))
+    assert plain["engine"][0] != 0
+    _assert_meets_contract(plain, ref, "sensitive run, no margin")
+
+
+# A sweep run (biglide sweep's default sampling around P06, sample 3,506, T3) whose 2 and
+# 4 ms runs agree within a tenth of the first check's bound while the 2 ms IAE_x is 1.22
+# times its tolerance off; its 3 ms run does not agree (BENCHMARKS.md, log row 86).
+AGREE_BY_CHANCE = dict(m=0.033417762161797246, m1=0.8694224334523458, m2=0.7817002217688824,
+                       ms1=0.00450245756475702, ms2=0.004386241619607669,
+                       J1=0.00024192807217884575, J2=0.00025676680777453765,
+                       m_a=0.37295231359146835, k_t=216.82230554212367, Gfs=0.32115214472761544,
+                       Gfc=0.2141014298184103, b=0.21966159819691566, b_t=8.021353977986317)
+AGREE_BY_CHANCE_DM = 0.5415221168628299
+
+
+def test_a_run_the_first_check_accepts_outside_the_contract_is_refused_by_the_second():
+    ctrl = bj.make_controller("smc-bs", P06)
+    g = ctrl.default_gains(10.0, T3.start)
+    args = (bj.stack([bj.ElasticPlant(P06.replace(**AGREE_BY_CHANCE), AGREE_BY_CHANCE_DM)]), ctrl,
+            bj.stack([g]), bj.stack([T3]))
+    ref = bj.run_stacked(*args, solver=TIGHT)
+    fine, near, coarse = _fixed_runs(args, (2e-3, 3e-3, 4e-3))
+    # the case: the first check alone accepts the 2 ms run, which is outside the contract
+    assert step_doubling_check(fine, coarse, CONTRACT)[0][0]
+    with pytest.raises(AssertionError):
+        _assert_meets_contract(fine, ref, "2 ms run")
+    # and the second check refuses it
+    second = dataclasses.replace(CONTRACT, margin=CONTRACT.near_margin)
+    assert not step_doubling_check(fine, near, second)[0][0]
+    out = run_members(*args)
+    assert out["engine"][0] > 0  # refined
+    _assert_meets_contract(out, ref, "agreeing by chance")
 
 
 def test_exact_sign_runs_on_the_adaptive_path():

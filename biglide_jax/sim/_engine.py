@@ -39,16 +39,27 @@ same arrays as :func:`~biglide_jax.sim.run_stacked`, the adaptive diffrax path, 
    and 2.4e-2 off at 4 ms, 185 times more where the order says 32, so the first check
    overstates the error at 2 ms more than a hundredfold, and 3,360 of 8,192 rows missed
    it by a factor of at most 2 (their IAE_y, 1e-6 m s, moving by a quarter of its floor)
-   and were run again at 1 ms. A member that misses the first check at the base step by
-   at most :data:`_NEAR_MISS` (2) and failed at neither step is therefore run at
-   :math:`1.5h` and accepted on the same test against that run, with the margin
-   ``contract.near_margin`` (8; asymptotically :math:`|C_h - C_{1.5h}| \approx
-   (1.5^p - 1)|C_h - C|`, 6.6 for Tsit5). On the runs of 4,096 sweep samples x T1-T4 it
-   accepted 63-64 % of those it was tried on, every one within the contract of the rtol
-   1e-10 reference (the worst at 0.33 of its tolerance), and all 3,360 of those eval
-   rows. It is not tried at the refinements: at :math:`h/2` and :math:`h/4` it accepted
-   53-60 % and 16-50 %, and whole sweeps were no faster with it there (BENCHMARKS.md,
-   log row 76).
+   and were run again at 1 ms. And two runs can agree by chance where both are off: of
+   the 24,576 runs of sweep samples 0-6,143 x T1-T4 the first check accepted one at 2 ms
+   whose IAE_x was 1.22 times its tolerance off (sample 3,506, T3; its 3 ms run did not
+   agree), as the code before BENCHMARKS.md's log row 84, whose rounding differed,
+   accepted another at 3.96 times. So every member that failed at neither step and
+   passed the first check at the base step, or missed it by at most :data:`_NEAR_MISS`
+   (2), is run at :math:`1.5h` and accepted only if the same test passes against that
+   run too, with the margin ``contract.near_margin`` (8; asymptotically :math:`|C_h -
+   C_{1.5h}| \approx (1.5^p - 1)|C_h - C|`, 6.6 for Tsit5): a member the first check
+   accepted needs both, a near miss this one. On those 24,576 runs none was then outside
+   the contract (the worst at 0.97 of its tolerance, a near miss this check verified;
+   0.51 among those both accepted), for 7 % more fixed-step work in a sweep (2 % with the
+   fallback counted) and 22 % more in an eval whose rows all pass (every row now runs at
+   :math:`1.5h`, where 41 % did). On the 16,384 runs of samples 0-4,095 the second check
+   alone, without the :math:`2h` run, was cheaper (6 % less than before on an eval) and
+   left none outside either, but its worst was 0.84 against 0.60 with both: one agreement
+   where two are asked (BENCHMARKS.md, log row 86). It is not tried at the refinements:
+   at :math:`h/2` and :math:`h/4` it accepted 53-60 % and 16-50 % of near misses, and
+   whole sweeps were no faster with it there (log row 76); required there as at the base
+   step, it cost 8 % more sweep work for a worst of 0.38 against 0.60, none outside
+   either way (log row 86).
 2. **Refinement.** A member that fails the check is run again at :math:`h/2` and checked
    against its :math:`h` result, and so on ``refinements`` times. Not a member that
    failed (left the workspace) at both steps: its failure time converges far more
@@ -94,8 +105,9 @@ same arrays as :func:`~biglide_jax.sim.run_stacked`, the adaptive diffrax path, 
 Every member reports which path gave its numbers (``engine``: 0 for :math:`h`, :math:`k`
 for :math:`h/2^k`, -1 for adaptive; ``float32``: the base step's single-precision run)
 and its step-doubling estimate (``error``: the largest
-:math:`m|C_h - C_{2h}| / (r|C_h| + a_C)`, at most 1 when accepted; the second check's,
-against :math:`C_{1.5h}`, where that one accepted it; NaN when adaptive).
+:math:`m|C_h - C_{2h}| / (r|C_h| + a_C)`, at most 1 when accepted; at the base step the
+larger of it and the second check's, against :math:`C_{1.5h}`, or the second check's
+alone where that one verified a near miss; NaN when adaptive).
 
 **Determinism.** The fixed-step driver is elementwise along the batch and runs calls of
 ``lanes`` members per device while every device can be given one, the rest of a pass in
@@ -443,26 +455,30 @@ def step_doubling_check(fine, coarse, contract: AccuracyContract):
     return ok, np.where(np.isfinite(ratio), ratio, np.inf)
 
 
-# The second check (module doc, 1.) is tried on a member whose first check's ratio is at
-# most this: on the runs of 4,096 sweep samples x T1-T4 it accepted 63-64 % of those at
-# the base step (none outside the contract), 27-33 % of those between 2 and 8, where the
-# run at 1.5h (2/3 of a run at h) costs about what the runs at h/2 it saves do.
+# The second check (module doc, 1.) verifies on its own a member whose first check's ratio
+# is at most this: on the runs of 4,096 sweep samples x T1-T4 it accepted 63-64 % of those
+# between 1 and 2 at the base step (none outside the contract), 27-33 % of those between 2
+# and 8, where the run at 1.5h (2/3 of a run at h) costs about what the runs at h/2 it saves do.
 _NEAR_MISS = 2.0
 
 
 def _second_check(run_near, fine, coarse, ok, err, contract: AccuracyContract):
-    """``(ok, err)`` after the second check: each member that missed the first one by at
-    most :data:`_NEAR_MISS`, and failed at neither step, run at :math:`1.5h` (``run_near`` of
-    the indices, into ``fine`` and ``coarse``) and accepted on the ``near_margin``."""
-    near = np.flatnonzero(~ok & (np.asarray(fine["failure"]) == 0)
-                          & (np.asarray(coarse["failure"]) == 0) & (err <= _NEAR_MISS))
-    if near.size == 0:
+    """``(ok, err)`` after the second check (module doc, 1.): each member that failed at
+    neither step and passed the first check, or missed it by at most :data:`_NEAR_MISS`,
+    run at :math:`1.5h` (``run_near`` of the indices, into ``fine`` and ``coarse``) and
+    accepted only where this check passes on the ``near_margin``. A member that passed
+    the first check and misses this one is not accepted (its ``err`` then this check's)."""
+    tried = np.flatnonzero((ok | (err <= _NEAR_MISS)) & (np.asarray(fine["failure"]) == 0)
+                           & (np.asarray(coarse["failure"]) == 0))
+    if tried.size == 0:
         return ok, err
     ok_near, err_near = step_doubling_check(
-        _take(fine, near), run_near(near), dataclasses.replace(contract, margin=contract.near_margin))
+        _take(fine, tried), run_near(tried), dataclasses.replace(contract, margin=contract.near_margin))
     ok, err = ok.copy(), err.copy()
-    ok[near] = ok_near
-    err[near[ok_near]] = err_near[ok_near]
+    passed_first = ok[tried]
+    ok[tried] = ok_near
+    # accepted on both: the larger ratio; accepted on the second alone, or refused by it: its own
+    err[tried] = np.where(passed_first & ok_near, np.maximum(err[tried], err_near), err_near)
     return ok, err
 
 
@@ -539,6 +555,7 @@ def run_members(plants, controller, gains, trajectories, *, engine="fast",
             fine[k][redo] = again[k]
         ok[redo], err[redo] = ok_again, err_again
     ok, err = _second_check(run_near, fine, coarse, ok, err, eng.contract)
+    single &= ok  # a float32 result the second check refused is refined in float64
     out = {k: np.array(fine[k]) for k in METRIC_KEYS}
     out["engine"] = np.where(ok, 0, -1).astype(np.int32)
     out["error"] = err.copy()
