@@ -68,7 +68,11 @@ DEFAULT_CONFIG = {
     "plant": "elastic",
     "measurement": "link",
     "omega": 10.0,
-    "chunk": 256,
+    # 1,024 samples (4,096 runs, a few seconds of work, what an interruption can lose): the
+    # fallback and the refinements of a larger chunk run in fewer, fuller calls; a
+    # 4,096-sample sweep took 21.0-21.5 s against 24.1 s in chunks of 256 (BENCHMARKS.md,
+    # log row 88)
+    "chunk": 1024,
 }
 CONFIG_HELP = {
     "masses": "relative half-width of the uniform perturbation of m, m1, m2, ms1, ms2, J1, J2, m_a",
