@@ -34,8 +34,9 @@ def add_parser(sub, parents):
     sp.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
     sp.add_argument("--config", metavar="FILE",
                     help="TOML/JSON overrides of the perturbation config; keys: " + ", ".join(DEFAULT_CONFIG))
-    sp.add_argument("--chunk", type=int, help="samples per chunk file: the unit of resumption and of a Dask task (default "
-                    f"{DEFAULT_CONFIG['chunk']})")
+    sp.add_argument("--chunk", type=int,
+                    help="samples per chunk file: the unit of resumption and of a Dask task "
+                         f"(default {DEFAULT_CONFIG['chunk']})")
     add_sign_option(sp)
     add_engine_options(sp)
     add_progress_option(sp)
