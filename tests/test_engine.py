@@ -12,8 +12,6 @@ easy members only).
 
 from __future__ import annotations
 
-import dataclasses
-
 import equinox as eqx
 import jax
 import numpy as np
@@ -21,7 +19,8 @@ import pytest
 
 import biglide_jax as bj
 from biglide_jax.sim._engine import (
-    AccuracyContract, Engine, engine_labels, run_members, step_doubling_check,
+    AccuracyContract, Engine, as_doubling_ratio, base_contract, engine_labels, near_steps,
+    run_members, step_doubling_check,
 )
 
 PARAMS = bj.paper_params()
@@ -81,30 +80,33 @@ def test_mixed_batch_meets_the_contract_on_the_elastic_plant(smc_bs_elastic):
     _assert_meets_contract(out, ref, [m[3] for m in members])
     assert out["failure"][:4].tolist() == [0, 0, 0, 0] and out["failure"][4] != 0
     assert out["engine"][0] == 0  # the easy member is verified at the base step
-    assert out["engine"][1] != 0  # the stiff one is not: its 4 ms check step is unstable
-    coarse = jax.tree.map(np.asarray, eqx.filter_jit(bj.batched_rollout)(
-        members[1][0], bj.make_controller("smc-bs", PARAMS), bj.stack([members[1][1]]), T1,
-        in_axes=(None, 0, None), solver=bj.SolverConfig(dt=2 * Engine.dt)))
-    assert (coarse.failure[0] != 0
-            or not np.allclose(coarse.isv[0], ref["isv"][1], rtol=CONTRACT.rtol))
+    # the stiff one is not: past the stability limit of its boundary layer its criteria move
+    # with the step (IAE_y by 6 % from 2 to 3 ms, by 81 % to 4 ms)
+    assert out["engine"][1] != 0
+    stiff = (bj.stack([members[1][0]]), bj.make_controller("smc-bs", PARAMS),
+             bj.stack([members[1][1]]), bj.stack([T1]))
+    ok, ratio = step_doubling_check(*_fixed_runs(stiff, (2e-3, 3e-3)), base_contract(CONTRACT))
+    assert not ok[0] and ratio[0] > 2.0
     assert np.all(np.isnan(out["error"][out["engine"] < 0]))
     assert np.all(out["error"][out["engine"] == 0] <= 1.0)
 
 
-def test_a_near_miss_is_verified_at_the_base_step_by_the_second_check():
+def test_a_row_the_step_doubling_misses_is_verified_at_the_base_step():
     # a gain row of the benchmark's eval (row 5 of benchmarks/problem.py's gain_batch: K
     # and beta of the defaults scaled by these factors) whose IAE_y, 1e-6 m s, moves by
-    # about a quarter of its floor from 2 to 4 ms: the first check misses it by less than
-    # 2, the second (2 ms against 3 ms, margin 8) accepts it, within the contract
+    # about a quarter of its floor from 2 to 4 ms, 4 ms being far from the asymptotic
+    # range: step doubling (2 against 4 ms, margin 4) misses it by less than 2, the base
+    # step's check (2 against 3 ms, margin 10) accepts it, within the contract
     ctrl = bj.make_controller("smc-bs", PARAMS)
     g0 = ctrl.default_gains(10.0, T1.start)
     g = eqx.tree_at(lambda g: (g.k, g.beta), g0,
                     (g0.k * np.array([0.9811327868458185, 0.9849713310599826]),
                      g0.beta * np.array([1.0068249765877453, 1.00588758046297])))
     args = (bj.stack([bj.ElasticPlant(P06, 0.0)]), ctrl, bj.stack([g]), bj.stack([T1]))
-    fine, coarse = _fixed_runs(args, (2e-3, 4e-3))
+    fine, near, coarse = _fixed_runs(args, (2e-3, 3e-3, 4e-3))
     ok, ratio = step_doubling_check(fine, coarse, CONTRACT)
     assert not ok[0] and 1.0 < ratio[0] <= 2.0
+    assert step_doubling_check(fine, near, base_contract(CONTRACT))[0][0]
     out, ref = _run_both([bj.ElasticPlant(P06, 0.0)], ctrl, [g], [T1])
     assert out["engine"][0] == 0 and out["error"][0] <= 1.0
     _assert_meets_contract(out, ref, ["near miss"])
@@ -198,14 +200,14 @@ def test_a_sensitive_run_is_not_accepted_on_two_steps_that_agree_and_are_wrong()
     assert step_doubling_check(fine, coarse, AccuracyContract(margin=1.0))[0][0]
     with pytest.raises(AssertionError):
         _assert_meets_contract(fine, ref, "2 ms run")
-    # and the second check, required of every member the first accepts, refuses it even then
-    plain = run_members(*args, engine=Engine(contract=AccuracyContract(margin=1.0)))
+    # and the base step's check, against 3 ms, refuses it even without its margin
+    plain = run_members(*args, engine=Engine(contract=AccuracyContract(margin=1.0, near_margin=1.0)))
     assert plain["engine"][0] != 0
     _assert_meets_contract(plain, ref, "sensitive run, no margin")
 
 
 # A sweep run (biglide sweep's default sampling around P06, sample 3,506, T3) whose 2 and
-# 4 ms runs agree within a tenth of the first check's bound while the 2 ms IAE_x is 1.22
+# 4 ms runs agree within a tenth of step doubling's bound while the 2 ms IAE_x is 1.22
 # times its tolerance off; its 3 ms run does not agree (BENCHMARKS.md, log row 86).
 AGREE_BY_CHANCE = dict(m=0.033417762161797246, m1=0.8694224334523458, m2=0.7817002217688824,
                        ms1=0.00450245756475702, ms2=0.004386241619607669,
@@ -215,20 +217,20 @@ AGREE_BY_CHANCE = dict(m=0.033417762161797246, m1=0.8694224334523458, m2=0.78170
 AGREE_BY_CHANCE_DM = 0.5415221168628299
 
 
-def test_a_run_the_first_check_accepts_outside_the_contract_is_refused_by_the_second():
+def test_a_run_whose_2_and_4_ms_runs_agree_outside_the_contract_is_refused_at_the_base_step():
     ctrl = bj.make_controller("smc-bs", P06)
     g = ctrl.default_gains(10.0, T3.start)
     args = (bj.stack([bj.ElasticPlant(P06.replace(**AGREE_BY_CHANCE), AGREE_BY_CHANCE_DM)]), ctrl,
             bj.stack([g]), bj.stack([T3]))
     ref = bj.run_stacked(*args, solver=TIGHT)
     fine, near, coarse = _fixed_runs(args, (2e-3, 3e-3, 4e-3))
-    # the case: the first check alone accepts the 2 ms run, which is outside the contract
+    # the case: step doubling accepts the 2 ms run, which is outside the contract
     assert step_doubling_check(fine, coarse, CONTRACT)[0][0]
     with pytest.raises(AssertionError):
         _assert_meets_contract(fine, ref, "2 ms run")
-    # and the second check refuses it
-    second = dataclasses.replace(CONTRACT, margin=CONTRACT.near_margin)
-    assert not step_doubling_check(fine, near, second)[0][0]
+    # and the check against 3 ms refuses it, even at step doubling's margin
+    assert not step_doubling_check(fine, near, base_contract(CONTRACT))[0][0]
+    assert not step_doubling_check(fine, near, CONTRACT)[0][0]
     out = run_members(*args)
     assert out["engine"][0] > 0  # refined
     _assert_meets_contract(out, ref, "agreeing by chance")
@@ -443,6 +445,24 @@ def test_a_member_far_from_the_contract_is_not_refined():
     assert engine_module._hopeful(same, same, ratio, eng, 1).tolist() == [True, False, False, True, False, False]
     assert engine_module._hopeful(same, cut, ratio, eng, 1).tolist() == [True, False, False, True, False, True]
     assert not engine_module._hopeful(same, same, ratio, Engine(method="rk4"), 0)[1]  # 2^(4 2) < 1000
+
+
+@pytest.mark.parametrize("n_fine", [2, 3, 1000, 1001])
+def test_the_base_check_ratio_converts_to_step_doublings_in_the_asymptotic_range(n_fine):
+    # criteria whose error is exactly K h^5 (Tsit5's order): the base check's ratio against
+    # the run at near_steps(n_fine) steps, converted, is step doubling's against 2h
+    horizon, p = 2.0, 5  # (p: Tsit5's order)
+    exact = np.array([[2e-4, 3e-6]]), np.array([[40.0, 25.0]])
+    def at(n):
+        e = 1e-4 * (n_fine / n) ** p  # relative error 1e-4 at h
+        return dict(iae=exact[0] * (1 + e), isv=exact[1] * (1 + e), failure=np.zeros(1, np.int32),
+                    t_end=np.full(1, horizon))
+    fine = at(n_fine)
+    _, near_ratio = step_doubling_check(fine, at(near_steps(n_fine)), base_contract(CONTRACT))
+    _, doubling_ratio = step_doubling_check(fine, at(n_fine / 2), CONTRACT)
+    np.testing.assert_allclose(as_doubling_ratio(near_ratio, Engine(), n_fine), doubling_ratio,
+                               rtol=1e-9)
+    assert near_steps(n_fine) < n_fine
 
 
 @pytest.mark.parametrize("bad", [dict(kind="fastest"), dict(dt=-1e-3), dict(dt=float("nan")),

@@ -6,69 +6,62 @@ same arrays as :func:`~biglide_jax.sim.run_stacked`, the adaptive diffrax path, 
 (:func:`~biglide_jax.sim._fixedstep.integrate_uniform`, batch-last, on every device) under an
 **accuracy contract checked per member**:
 
-1. **Step doubling.** Every member is integrated with the base step :math:`h` and with
-   :math:`2h` (equal steps over the horizon :math:`T`: :math:`2h = T / n` with
-   :math:`n = \lceil T / 2\,dt \rceil`, so :math:`h \le dt`; every step size runs in
-   the same compiled program, :func:`~biglide_jax.sim._fixedstep.integrate_uniform`,
-   from start states solved once per member). For an explicit Runge-Kutta method of order :math:`p \ge 1` in its
-   asymptotic range, :math:`C_h - C = O(h^p)`, so the difference
-   :math:`|C_h - C_{2h}| \approx (2^p - 1)\,|C_h - C|` would bound the error of the
-   finer result with a margin of :math:`2^p - 1` (31 for Tsit5). Not every member is in
-   that range at the steps used. On the runs of a sweep (perturbed plants, some linearly
-   unstable at the start and held by friction and the sliding law; samples 0-1,280 of
-   ``biglide sweep``'s defaults around the benchmark's parameters, 5,120 runs), 22 of
-   3,102 fixed-step results accepted on :math:`|C_h - C_{2h}| \le r|C_h| + a_C` were
-   outside the contract, by up to 4x: a sensitive loop's error need not shrink with the
-   step as the order says (one such run: 0.55 % off at 4 and at 2 ms alike, 4e-5 at 1
-   ms). The member's result at :math:`h` is therefore *accepted* when, for each
+1. **The check at the base step.** Every member is integrated with the base step
+   :math:`h` and with :math:`1.5h` (equal steps over the horizon :math:`T`: :math:`n =
+   \max(2, \lceil T / dt \rceil)` steps of :math:`h = T / n \le dt`, and the nearest whole number
+   to :math:`n / 1.5` for the other; every step size runs in the same compiled program,
+   :func:`~biglide_jax.sim._fixedstep.integrate_uniform`, from start states solved once
+   per member). For an explicit Runge-Kutta method of order :math:`p` in its asymptotic
+   range, :math:`C_h - C = O(h^p)`, so :math:`|C_h - C_{1.5h}| \approx (1.5^p - 1)\,|C_h
+   - C|` (6.6 for Tsit5). The member's result at :math:`h` is *accepted* when, for each
    criterion :math:`C` (IAE_x, IAE_y, ISV_1, ISV_2),
 
-   .. math:: m\,|C_h - C_{2h}| \le r\,|C_h| + a_C,
+   .. math:: m_b\,|C_h - C_{1.5h}| \le r\,|C_h| + a_C,
 
-   with the margin :math:`m` = ``contract.margin`` (4), :math:`r` = ``contract.rtol``
-   (1e-3) and :math:`a_C` an absolute floor for criteria at solver-noise level (IAE of an
-   unloaded rigid computed-torque run), and the failure bits agree and the failure times
-   differ by at most ``contract.t_tol`` (1e-5 s). With the margin no run of samples
-   0-512 and 768-1,280 (4,096 runs) was outside the contract; a margin of 2, or of 4 on
-   the relative part only, left 1-2 outside (BENCHMARKS.md, log row 69).
-   A stiff member (a boundary layer past the method's stability limit, the exact sign)
-   never passes: at :math:`2h` it blows up or its criteria jump.
+   with the margin :math:`m_b` = ``contract.near_margin`` (10), :math:`r` =
+   ``contract.rtol`` (1e-3) and :math:`a_C` an absolute floor for criteria at
+   solver-noise level (IAE of an unloaded rigid computed-torque run), and the failure
+   bits agree and the failure times differ by at most ``contract.t_tol`` (1e-5 s). A
+   stiff member (a boundary layer past the method's stability limit, the exact sign)
+   never passes: at :math:`1.5h` it blows up or its criteria jump.
 
-   *The second check.* :math:`2h` can be far from the asymptotic range where :math:`h`
-   is in it: on the throughput problem's gain rows, Tsit5's IAE_y is 1.3e-4 off at 2 ms
-   and 2.4e-2 off at 4 ms, 185 times more where the order says 32, so the first check
-   overstates the error at 2 ms more than a hundredfold, and 3,360 of 8,192 rows missed
-   it by a factor of at most 2 (their IAE_y, 1e-6 m s, moving by a quarter of its floor)
-   and were run again at 1 ms. And two runs can agree by chance where both are off: of
-   the 24,576 runs of sweep samples 0-6,143 x T1-T4 the first check accepted one at 2 ms
-   whose IAE_x was 1.22 times its tolerance off (sample 3,506, T3; its 3 ms run did not
-   agree), as the code before BENCHMARKS.md's log row 84, whose rounding differed,
-   accepted another at 3.96 times. So every member that failed at neither step and
-   passed the first check at the base step, or missed it by at most :data:`_NEAR_MISS`
-   (2), is run at :math:`1.5h` and accepted only if the same test passes against that
-   run too, with the margin ``contract.near_margin`` (8; asymptotically :math:`|C_h -
-   C_{1.5h}| \approx (1.5^p - 1)|C_h - C|`, 6.6 for Tsit5): a member the first check
-   accepted needs both, a near miss this one. On those 24,576 runs none was then outside
-   the contract (the worst at 0.97 of its tolerance, a near miss this check verified;
-   0.51 among those both accepted), for 7 % more fixed-step work in a sweep (2 % with the
-   fallback counted) and 22 % more in an eval whose rows all pass (every row now runs at
-   :math:`1.5h`, where 41 % did). On the 16,384 runs of samples 0-4,095 the second check
-   alone, without the :math:`2h` run, was cheaper (6 % less than before on an eval) and
-   left none outside either, but its worst was 0.84 against 0.60 with both: one agreement
-   where two are asked (BENCHMARKS.md, log row 86). It is not tried at the refinements:
-   at :math:`h/2` and :math:`h/4` it accepted 53-60 % and 16-50 % of near misses, and
-   whole sweeps were no faster with it there (log row 76); required there as at the base
-   step, it cost 8 % more sweep work for a worst of 0.38 against 0.60, none outside
-   either way (log row 86).
-2. **Refinement.** A member that fails the check is run again at :math:`h/2` and checked
-   against its :math:`h` result, and so on ``refinements`` times. Not a member that
-   failed (left the workspace) at both steps: its failure time converges far more
+   *Why* :math:`1.5h` *and not* :math:`2h`. Not every member is in the asymptotic range
+   at the steps used, and two runs can agree by chance where both are off; the nearer
+   the second step, the nearer it is to that range. The step doubling (:math:`h`
+   against :math:`2h`) was this check first. On the runs of a sweep (perturbed plants,
+   some linearly unstable at the start and held by friction and the sliding law) it
+   accepted results outside the contract: 22 of 3,102 without a margin (a sensitive
+   loop's error need not shrink with the step as the order says: one run 0.55 % off at
+   4 and at 2 ms alike, 4e-5 at 1 ms; log row 69), and with its margin of 4 one of the
+   24,576 runs of sweep samples 0-6,143 x T1-T4, at 2 ms, with IAE_x 1.22 times its
+   tolerance off (sample 3,506, T3: its 2 and 4 ms runs agreed, its 3 ms run did not;
+   log row 86). And :math:`2h` is often far from the asymptotic range where :math:`h`
+   is in it: on the throughput problem's gain rows Tsit5's IAE_y is 1.3e-4 off at 2 ms
+   and 2.4e-2 off at 4 ms, 185 times more where the order says 32. Against the adaptive
+   reference at rtol 1e-10 on those 24,576 runs (the engine's policy simulated on the
+   runs at every step, BENCHMARKS.md, log row 89), this check alone left none outside
+   the contract, the worst at 0.78 of its tolerance (13 runs above 0.3 of it, 7 above
+   0.5, 1 above 0.7, none above 0.9), where the code before it, which asked the step
+   doubling and this check (at margin 8) of every run, or this one alone of a run the
+   doubling missed by at most 2, left none outside either, its worst at 0.97 (12, 5, 1
+   and 1); at margin 8 this check's worst was 0.97 too, with more runs near it (23, 10,
+   3, 1). Without the :math:`2h` run an eval row whose run at :math:`h` is accepted
+   costs 1.67 runs at :math:`h` instead of 2.17, and a sweep's fixed steps 7 % less.
+2. **Refinement.** A member that fails the check is run again at :math:`h/2` and
+   checked against its :math:`h` result by step doubling, :math:`m\,|C_{h/2} - C_h| \le
+   r\,|C_{h/2}| + a_C` with the margin :math:`m` = ``contract.margin`` (4;
+   :math:`|C_{h/2} - C_h| \approx (2^p - 1)|C_{h/2} - C|`, 31 for Tsit5: with the margin,
+   no run of samples 0-512 and 768-1,280 of a sweep, 4,096 runs, was outside the
+   contract; a margin of 2, or of 4 on the relative part only, left 1-2 outside; log row
+   69), and so on ``refinements`` times. Not a member that failed (left the workspace)
+   at both :math:`h` and :math:`1.5h`: its failure time converges far more
    slowly than the method's order (an unstable loop amplifies every error up to the
    crossing), so it goes to the adaptive path at once. (Measured on a sweep's runs: at
    2 ms none of those had failure times within 1e-5 s, median difference 9.7e-3 s,
    shrinking 4-8x per halving; BENCHMARKS.md, log rows 56 and 60.) Nor a member with the
-   same failure bits at both steps whose error ratio (below) exceeds :math:`2^{p L}`,
-   with :math:`L` the refinements left and :math:`p` the method's order: it would need
+   same failure bits at both steps whose error ratio (below; at the base step its
+   ratio against :math:`1.5h` in a doubling's units, :func:`as_doubling_ratio`) exceeds
+   :math:`2^{p L}`, with :math:`L` the refinements left and :math:`p` the method's order: it would need
    its error to shrink faster than the order gives at every halving left, and the
    refined members of a sweep shrink by a median of about 3 per halving, not 32 (of 625
    whose ratio exceeded 32 at 1 ms, 26 passed at 0.5 ms, a pass that costs about what
@@ -85,12 +78,12 @@ same arrays as :func:`~biglide_jax.sim.run_stacked`, the adaptive diffrax path, 
    reference the tests compare against. The check cannot verify a discontinuous law (the exact sign,
    ``controller.discontinuous``): at fixed steps the force chatters across the switching
    surface with an energy (ISV) that does not shrink with the step, so :math:`C_h` and
-   :math:`C_{2h}` can agree with each other and not with the solution (measured: ISV 100
-   times the converged one, both steps agreeing).
+   a coarser run can agree with each other and not with the solution (measured against
+   :math:`C_{2h}`: ISV 100 times the converged one, both steps agreeing).
 
 4. **Single precision** (``dtype="float32"``). The run at :math:`h`, the one reported, is
    integrated in float32 (state, constants and field; start states solved in float64),
-   the :math:`2h` run in float64, and the same check compares them. The difference then
+   the :math:`1.5h` run in float64, and the same check compares them. The difference then
    holds the single-precision run's rounding error itself, not the difference of two
    runs' rounding (rounding that both would share, such as that of the constants or of
    the sample times, would cancel there), next to the truncation error the doubling
@@ -104,10 +97,10 @@ same arrays as :func:`~biglide_jax.sim.run_stacked`, the adaptive diffrax path, 
 
 Every member reports which path gave its numbers (``engine``: 0 for :math:`h`, :math:`k`
 for :math:`h/2^k`, -1 for adaptive; ``float32``: the base step's single-precision run)
-and its step-doubling estimate (``error``: the largest
-:math:`m|C_h - C_{2h}| / (r|C_h| + a_C)`, at most 1 when accepted; at the base step the
-larger of it and the second check's, against :math:`C_{1.5h}`, or the second check's
-alone where that one verified a near miss; NaN when adaptive).
+and the error estimate of its last check (``error``: the largest
+:math:`m_b|C_h - C_{1.5h}| / (r|C_h| + a_C)` at the base step, :math:`m|C_{h/2^k} -
+C_{h/2^{k-1}}| / (r|C_{h/2^k}| + a_C)` at level :math:`k`; at most 1 when accepted, NaN
+when adaptive).
 
 **Determinism.** The fixed-step driver is elementwise along the batch and runs calls of
 ``lanes`` members per device while every device can be given one, the rest of a pass in
@@ -138,7 +131,7 @@ __all__ = ["ADAPTIVE", "DTYPES", "ENGINES", "FAST", "AccuracyContract", "Engine"
 
 ENGINES = ("fast", "adaptive")
 # The fast engine's precision of the reported run at the base step (module doc, 4.); the
-# 2h side of the check, the refinements and the adaptive path are float64 either way.
+# 1.5h side of the check, the refinements and the adaptive path are float64 either way.
 DTYPES = {"float64": None, "float32": "float32"}
 
 
@@ -150,9 +143,10 @@ class AccuracyContract:
     1e-7 m s is solver noise next to the 1e-5-1e-3 m s of tracking runs, and the ISV of
     any run that moves the robot is above 1e-2 N^2 s.
 
-    ``margin``: the step-doubling check accepts a difference of two steps within the
-    tolerance divided by it (module doc, 1.); ``near_margin`` is the second check's, on a
-    difference of the steps :math:`h` and :math:`1.5h` (module doc, 1.).
+    ``near_margin``: the check at the base step accepts a difference of the runs at
+    :math:`h` and :math:`1.5h` within the tolerance divided by it (module doc, 1.);
+    ``margin`` is the refinements' step doubling's, on a difference of the runs at
+    :math:`h/2^k` and :math:`h/2^{k-1}` (module doc, 2.).
 
     ``failed_criteria`` False is for a caller that reports nothing of a failed member but
     its failure and failure time (the tuner, whose cost of a failed scenario is a function
@@ -166,7 +160,7 @@ class AccuracyContract:
     t_tol: float = 1e-5
     failed_criteria: bool = True
     margin: float = 4.0
-    near_margin: float = 8.0
+    near_margin: float = 10.0
 
     def __post_init__(self):
         for name in ("rtol", "iae_floor", "isv_floor", "t_tol"):
@@ -207,7 +201,7 @@ class Engine:
     2 ms: most tracking runs pass at the first level); ``refinements`` is how many times a
     member is re-run at half the step before it falls back to the adaptive path;
     ``lanes`` the members per device per call; ``dtype`` "float32" runs the reported
-    base-step run in single precision, checked against the float64 ``2h`` run (module
+    base-step run in single precision, checked against the float64 ``1.5h`` run (module
     doc, 4.); ``fallback`` the adaptive steps of a member the fixed steps did not verify
     (module doc, 3.).
     """
@@ -455,31 +449,27 @@ def step_doubling_check(fine, coarse, contract: AccuracyContract):
     return ok, np.where(np.isfinite(ratio), ratio, np.inf)
 
 
-# The second check (module doc, 1.) verifies on its own a member whose first check's ratio
-# is at most this: on the runs of 4,096 sweep samples x T1-T4 it accepted 63-64 % of those
-# between 1 and 2 at the base step (none outside the contract), 27-33 % of those between 2
-# and 8, where the run at 1.5h (2/3 of a run at h) costs about what the runs at h/2 it saves do.
-_NEAR_MISS = 2.0
+def base_contract(contract: AccuracyContract) -> AccuracyContract:
+    """The contract of the check at the base step, of :math:`h` against :math:`1.5h`
+    (module doc, 1.): the refinements' test with the margin ``contract.near_margin``."""
+    return dataclasses.replace(contract, margin=contract.near_margin)
 
 
-def _second_check(run_near, fine, coarse, ok, err, contract: AccuracyContract):
-    """``(ok, err)`` after the second check (module doc, 1.): each member that failed at
-    neither step and passed the first check, or missed it by at most :data:`_NEAR_MISS`,
-    run at :math:`1.5h` (``run_near`` of the indices, into ``fine`` and ``coarse``) and
-    accepted only where this check passes on the ``near_margin``. A member that passed
-    the first check and misses this one is not accepted (its ``err`` then this check's)."""
-    tried = np.flatnonzero((ok | (err <= _NEAR_MISS)) & (np.asarray(fine["failure"]) == 0)
-                           & (np.asarray(coarse["failure"]) == 0))
-    if tried.size == 0:
-        return ok, err
-    ok_near, err_near = step_doubling_check(
-        _take(fine, tried), run_near(tried), dataclasses.replace(contract, margin=contract.near_margin))
-    ok, err = ok.copy(), err.copy()
-    passed_first = ok[tried]
-    ok[tried] = ok_near
-    # accepted on both: the larger ratio; accepted on the second alone, or refused by it: its own
-    err[tried] = np.where(passed_first & ok_near, np.maximum(err[tried], err_near), err_near)
-    return ok, err
+def near_steps(n_fine: int) -> int:
+    """The steps of the base check's partner run, :math:`1.5h` (to the nearest whole
+    number of steps over the horizon), for ``n_fine`` (at least 2) steps of :math:`h`."""
+    return max(1, round(n_fine / 1.5))
+
+
+def as_doubling_ratio(ratio, engine: Engine, n_fine: int):
+    """The base check's error ``ratio`` (against :math:`1.5h`, margin ``near_margin``) in
+    the units of a refinement's (against :math:`2h`, margin ``margin``), for
+    :func:`_hopeful`: in the asymptotic range :math:`|C_h - C_{rh}| \approx (r^p - 1)
+    |C_h - C|`, so the two ratios of one run stand as :math:`m (2^p - 1)` to
+    :math:`m_b (r^p - 1)` (1.88 for Tsit5 with margins 4 and 10; module doc, 2.)."""
+    p, c = method_order(engine.method), engine.contract
+    r = n_fine / near_steps(n_fine)
+    return ratio * (c.margin * (2.0 ** p - 1.0)) / (c.near_margin * (r ** p - 1.0))
 
 
 def _refinable(fine, coarse):
@@ -492,7 +482,7 @@ def _hopeful(fine, coarse, ratio, engine, level):
     error ``ratio`` shrinking by at most the method's :math:`2^p` per halving (module
     doc, 2.). A member that failed at one step only is given its refinements: its ratio
     compares a run cut short with one that was not, which says nothing of how the
-    criteria converge (a step past the stability limit at :math:`2h` only)."""
+    criteria converge (a step past the stability limit at the coarser step only)."""
     left = engine.refinements - level
     return ((ratio <= 2.0 ** (method_order(engine.method) * left))
             | (np.asarray(fine["failure"]) != np.asarray(coarse["failure"])))
@@ -529,33 +519,27 @@ def run_members(plants, controller, gains, trajectories, *, engine="fast",
     args = tuple(jax.tree.map(np.asarray, a) for a in (plants, gains, trajectories))
     horizon = float(trajectories.horizon)
     starts = _start_pass(args, controller, start, eng.lanes)
-    # Level k runs n_coarse 2^(k+1) equal steps (at most dt at level 0); level -1, the
-    # coarse side of the first check, n_coarse.
-    n_coarse = max(1, int(np.ceil(horizon / (2.0 * eng.dt) - 1e-9)))
+    # Level k runs n_fine 2^k equal steps (at most dt at level 0); the base check's
+    # partner, near_steps(n_fine).
+    n_fine = max(2, int(np.ceil(horizon / eng.dt - 1e-9)))  # so that the partner has fewer
     run = lambda level, members, bar=None, dtype=None: _fixed_pass(
-        args, starts, members, controller, eng.method, n_coarse * 2 ** (level + 1), eng.lanes, bar,
-        dtype)
-    # the second check's step, 1.5 h (to the nearest whole number of steps)
-    run_near = lambda members: _fixed_pass(
-        args, starts, members, controller, eng.method, max(1, round(n_coarse * 2 / 1.5)),
-        eng.lanes)
+        args, starts, members, controller, eng.method, n_fine * 2 ** level, eng.lanes, bar, dtype)
     every = np.arange(n)
-    coarse = run(-1, every)
+    near = _fixed_pass(args, starts, every, controller, eng.method, near_steps(n_fine), eng.lanes)
     fine = run(0, every, progress, DTYPES[eng.dtype])
-    ok, err = step_doubling_check(fine, coarse, eng.contract)
+    base = base_contract(eng.contract)
+    ok, err = step_doubling_check(fine, near, base)
     single = ok.copy() if eng.dtype == "float32" else np.zeros(n, bool)
-    redo = np.flatnonzero(~ok & _refinable(fine, coarse)) if eng.dtype == "float32" else []
+    redo = np.flatnonzero(~ok & _refinable(fine, near)) if eng.dtype == "float32" else []
     if len(redo):
         # Those the single-precision run did not verify start again from the float64 run
         # at h (module doc, 4.); one that failed at both steps goes to the adaptive path
         # below, as in float64.
         again = run(0, redo)
-        ok_again, err_again = step_doubling_check(again, _take(coarse, redo), eng.contract)
+        ok_again, err_again = step_doubling_check(again, _take(near, redo), base)
         for k in METRIC_KEYS:
             fine[k][redo] = again[k]
         ok[redo], err[redo] = ok_again, err_again
-    ok, err = _second_check(run_near, fine, coarse, ok, err, eng.contract)
-    single &= ok  # a float32 result the second check refused is refined in float64
     out = {k: np.array(fine[k]) for k in METRIC_KEYS}
     out["engine"] = np.where(ok, 0, -1).astype(np.int32)
     out["error"] = err.copy()
@@ -563,7 +547,8 @@ def run_members(plants, controller, gains, trajectories, *, engine="fast",
 
     # Members not yet verified, and their last result (the coarse side of the next check);
     # those that failed at both steps go to the adaptive path (module doc, 2.).
-    refine = ~ok & _refinable(fine, coarse) & _hopeful(fine, coarse, err, eng, 0)
+    refine = (~ok & _refinable(fine, near)
+              & _hopeful(fine, near, as_doubling_ratio(err, eng, n_fine), eng, 0))
     adaptive = [np.flatnonzero(~ok & ~refine)]
     pending = np.flatnonzero(refine)
     last = {k: v[pending] for k, v in fine.items()}

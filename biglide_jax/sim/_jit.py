@@ -132,6 +132,7 @@ def filter_jit(fn, *, compiler_options: tuple | None = REGION_COPIES):
         args, kwargs = join(treedef, static, traced, _TRACED)
         return fn(*args, **kwargs)
 
+    run.__name__ = run.__qualname__ = getattr(fn, "__name__", "run")  # JAX's log names it
     program = jit(run, compiler_options=compiler_options, static_argnums=(0, 1))
     store = Store(fn, functools.partial(xla_options, compiler_options)) if eligible(fn) else None
 

@@ -197,6 +197,17 @@ class _Leaf:
     """A leaf's place in a stored output structure."""
 
 
+def _named(call, fn):
+    """``call`` under ``fn``'s name, so that JAX's compilation log (``JAX_LOG_COMPILES``)
+    and profiles say which library function a stored program is."""
+
+    def program(*args):
+        return call(*args)
+
+    program.__name__ = program.__qualname__ = getattr(fn, "__name__", "program")
+    return program
+
+
 class Store:
     """The programs of one :func:`~biglide_jax.sim._jit.filter_jit` function: ``run``
     gives its outputs from a stored program, or None where the usual path must run."""
@@ -239,7 +250,7 @@ class Store:
             if exported is None:
                 return None
             self._write(path, exported, out_tree)
-        return jax.jit(exported.call, compiler_options=options), out_tree
+        return jax.jit(_named(exported.call, self.fn), compiler_options=options), out_tree
 
     def _export(self, treedef, static, traced, marker):
         fn, out = self.fn, {}
