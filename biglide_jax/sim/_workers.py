@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import itertools
 import threading
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 
 from ._batch import on_devices
 
@@ -121,3 +121,40 @@ class DeviceWorkers:
     def __exit__(self, exc_type, exc, tb):
         self.close(cancel=exc_type is not None)
         return False
+
+
+# Blocks in flight at once in :func:`overlapped`: two keep both devices busy while one
+# block is on the host. `biglide eval`'s 8,192 benchmark rows in blocks of 1,024, one
+# process alternating: 1.38-1.62 s (median 1.51) against 1.42-1.90 s (1.73) one block
+# after the other; a sweep's chunks of 4,096 runs, whose passes fill the devices, were
+# no faster so (17.2 against 15.6 s median for 5,120 samples; BENCHMARKS.md, log row 89).
+IN_FLIGHT = 2
+
+
+def overlapped(fn, items, *, in_flight: int = IN_FLIGHT, name: str = "biglide-blocks"):
+    """``(i, fn(*items[i]))`` for every item, in the order they finish: the first in the
+    caller's thread (it traces and compiles the programs the others share), then the rest
+    ``in_flight`` at a time in worker threads, each block's batches on every device.
+
+    A command that runs its members in blocks (``biglide eval``) otherwise leaves devices
+    idle whenever a block is on the host (between the fast engine's passes: gathering
+    the results, the accuracy check, the next pass's members) and while a pass of a few
+    members (a refinement) keeps one device busy. A block's numbers are those it gives
+    alone (a member's do not depend on its batch, nor on what else runs). Interrupted (an
+    exception in ``fn``, Ctrl-C while waiting), the blocks not begun are dropped and the
+    running ones waited for, their results not given."""
+    items = list(items)
+    if not items:
+        return
+    yield 0, fn(*items[0])
+    if len(items) == 1:
+        return
+    pool = ThreadPoolExecutor(max(1, int(in_flight)), thread_name_prefix=name)
+    try:
+        running = {pool.submit(fn, *items[i]): i for i in range(1, len(items))}
+        while running:
+            done, _ = wait(running, return_when=FIRST_COMPLETED)
+            for future in sorted(done, key=running.get):
+                yield running.pop(future), future.result()
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)

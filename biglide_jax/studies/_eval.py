@@ -23,6 +23,7 @@ from ..controllers import controller_class, make_controller
 from ..model._params import Params, paper_params
 from ..sim._engine import Engine, as_engine, engine_labels, run_members
 from ..sim._closedloop import SolverConfig, failure_reason
+from ..sim._workers import overlapped
 from ..trajectories._trajectories import paper_trajectory
 from ._dask import check_cluster_options, cluster_client, map_chunks
 from ..plants._registry import make_plants
@@ -184,8 +185,10 @@ def evaluate(controller: str, table: GainTable, *, trajectories=("T1", "T2", "T3
     verified fixed step, e.g. "fixed 2 ms", or "adaptive"; "" when skipped). ``frame.attrs``
     holds ``seconds``, ``rollouts`` and ``marginal_rollouts_per_s``.
 
-    The members run in blocks of ``chunk``; the marginal rate is that of the blocks after
-    the first (which pays for compilation), NaN with one block. ``scheduler`` (a Dask
+    The members run in blocks of ``chunk``, two at once after the first
+    (:func:`~biglide_jax.sim._workers.overlapped`: the devices stay busy while a block is
+    on the host or refines a few members on one device); the marginal rate is that of the
+    blocks after the first (which pays for compilation), NaN with one block. ``scheduler`` (a Dask
     scheduler's address, or a ``distributed.Client``) or ``workers`` (a local cluster of
     that many processes) runs the blocks on a Dask cluster, one task each; the table is
     the same, value for value.
@@ -222,8 +225,8 @@ def evaluate(controller: str, table: GainTable, *, trajectories=("T1", "T2", "T3
                 parts[b] = res
                 timer.update(blocks[b][1] - blocks[b][0])
     elif n:
-        for b, block in enumerate(args):
-            parts[b] = eval_members(*block)
+        for b, res in overlapped(eval_members, args):
+            parts[b] = res
             timer.update(blocks[b][1] - blocks[b][0])
     if n:
         out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
