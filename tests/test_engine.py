@@ -237,7 +237,7 @@ def test_a_run_whose_2_and_4_ms_runs_agree_outside_the_contract_is_refused_at_th
 
 
 def test_exact_sign_runs_on_the_adaptive_path():
-    # A discontinuous law is not verifiable by step doubling (module doc of sim/_engine.py):
+    # A discontinuous law is not verifiable by the fixed steps' check (module doc of sim/_engine.py):
     # its members go to the adaptive path, bit for bit what run_stacked gives. (There the
     # step size collapses at the switching surface and the run is flagged "solver", as
     # is the adaptive reference at rtol 1e-10: no number is reported as converged.)

@@ -149,7 +149,7 @@ def add_engine_options(sp, default: str = "fast", dt: float = Engine.dt):
     the adaptive path; ``dt`` the default base step."""
     sp.add_argument("--engine", default=default, choices=list(ENGINES),
                     help="fast: fixed Runge-Kutta steps, each run checked against the accuracy contract "
-                         "(criteria within 1e-3) by step doubling and a run at 1.5 times the step, "
+                         "(criteria within 1e-3) against a run at 1.5 times the step, "
                          "and re-run at half the step, "
                          "then on the adaptive path, when it misses it; adaptive: every run on the "
                          f"adaptive path (default {default})")
@@ -158,7 +158,7 @@ def add_engine_options(sp, default: str = "fast", dt: float = Engine.dt):
     sp.add_argument("--dtype", default="float64", choices=list(DTYPES),
                     help="the fast engine's precision (default float64). float32: each run's "
                          "base-step integration in single precision, checked against the float64 "
-                         "run at twice the step (so its rounding is checked too); a run that misses "
+                         "run at 1.5 times the step (so its rounding is checked too); a run that misses "
                          "the contract is run again in float64. Needs --engine fast")
 
 

@@ -298,7 +298,7 @@ def integrate_uniform(plant, controller, gains, trajectory, x0, c0, flag0, metho
 
     ``n_steps`` may be traced (the loop is a ``while_loop`` with the step size a runtime
     value), so one compiled program serves every step size of a controller structure:
-    the engine's step doubling and refinements run four step sizes, each of which would
+    the engine's check and refinements run four step sizes, each of which would
     otherwise be a compilation of its own. A traced step size costs nothing measurable
     here (an A/B of this loop against the scan with the step as a constant, 256 members:
     74.7 against 85.4 ms); what once cost 3x was a step chosen per step by ``where``
