@@ -118,7 +118,7 @@ def write_report(path, problem: Problem, result: dict):
         "gradient's trace in the comparison) is that run's own, unverified"
         + (f": at the iterates evaluated again on the engine it was within {result['history_gap']:.2g} of "
            "the verified value" if result.get("history_gap") is not None else "")
-        + . Every other number here comes from the engine (fixed steps checked per run) "
+        + ". Every other number here comes from the engine (fixed steps checked per run) "
         "or the adaptive reference.",
         "",
         "### References of the normalisation",
