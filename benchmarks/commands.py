@@ -7,8 +7,9 @@ and its wall time and peak resident memory (of the process and everything it wai
 
 * ``biglide eval`` over gain tables of 1,024 and 8,192 rows x T1 (no payload), after a
   first (cold) run of 1,024 rows has filled the compilation cache: the marginal rate
-  ``(8192 - 1024) / (t_8192 - t_1024)`` leaves out import, tracing and loading the
-  programs, which both runs pay alike; and the rate the 8,192-row run prints;
+  ``(8192 - 1024) / (t_8192 - t_1024)`` (the medians of three interleaved pairs of runs)
+  leaves out import, tracing and loading the programs, which both runs pay alike; and
+  the rate the last 8,192-row run prints;
 * ``biglide sweep --samples N`` over T1-T4 (``4 N`` rollouts), on the same parameters;
 * ``biglide reproduce`` (the built-in paper parameters);
 * ``biglide tune --controller smc-bs`` with its defaults;
@@ -103,7 +104,7 @@ def _printed_rate(stdout: str):
 
 
 def run_commands(*, b_t: float, samples: int = 100_000, eval_rows=(1024, 8192), log=print,
-                 tune: bool = True, reproduce: bool = True) -> dict:
+                 tune: bool = True, reproduce: bool = True, eval_repeats: int = 3) -> dict:
     """Every command figure of the benchmark (the dict ``report.py`` renders).
 
     The commands share one compilation cache, empty at the start (a fresh machine):
@@ -135,13 +136,22 @@ def run_commands(*, b_t: float, samples: int = 100_000, eval_rows=(1024, 8192), 
             # same programs (a cold one would put its compilation into the difference).
             log(f"[bench] biglide eval --dtype {dtype}, {lo} rows x T1, cold ...")
             cold = run_eval(lo, dtype)
-            ev = {}
-            for n in eval_rows:
-                log(f"[bench] biglide eval --dtype {dtype}, {n} rows x T1 ...")
-                ev[n] = run_eval(n, dtype)
-            extra = ev[hi]["wall_s"] - ev[lo]["wall_s"]
+            # The difference of two whole processes is a second or two, and one process's
+            # start (interpreter, import, loading the programs) moves by about a second on
+            # these shared machines (3.4-6.4 s for the same 1,024-row run, BENCHMARKS.md,
+            # log row 89): so pairs of runs, interleaved, and the medians of their times.
+            walls, ev = {n: [] for n in eval_rows}, {}
+            for rep in range(eval_repeats):
+                for n in eval_rows:
+                    log(f"[bench] biglide eval --dtype {dtype}, {n} rows x T1 ({rep + 1}/{eval_repeats}) ...")
+                    ev[n] = run_eval(n, dtype)
+                    walls[n].append(ev[n]["wall_s"])
+            extra = float(np.median(walls[hi]) - np.median(walls[lo]))
+            pairs = [(hi - lo) / (b - a) for a, b in zip(walls[lo], walls[hi]) if b > a]
             res[key] = dict(runs={str(k): v for k, v in ev.items()}, cold=cold,
-                            marginal_per_s=(hi - lo) / extra if extra > 0 else None)
+                            walls={str(k): v for k, v in walls.items()},
+                            marginal_per_s=(hi - lo) / extra if extra > 0 else None,
+                            marginal_pairs_per_s=pairs)
         log(f"[bench] biglide sweep --samples {samples} ...")
         res["sweep"] = timed(biglide("sweep", "--controller", "smc-bs", "--samples", str(samples),
                                      "--params", str(params), "--no-progress", "--out", str(tmp / "sweep")),

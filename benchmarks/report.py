@@ -287,8 +287,11 @@ def commands_report(cm: dict, c: dict, sp: dict) -> str:
         L.append(f"| `biglide eval` marginal rate (rows {span}) | not measurable: the larger table did not "
                  "take longer (compilation dominates at these sizes) | >= 5x C (stretch 8x), >= 1000x SciPy | |")
     else:
+        pairs = cm["eval"].get("marginal_pairs_per_s") or []
+        spread = (f" (from the medians of interleaved runs; {len(pairs)} pairs alone "
+                  f"{min(pairs):.0f}-{max(pairs):.0f}/s)" if len(pairs) > 1 else "")
         L.append(f"| `biglide eval` marginal rate (rows {span}) | {marg:.0f}/s = {marg / c['per_s']:.1f}x the "
-                 f"C loop, {marg / sp['per_s']:.0f}x SciPy | >= 5x C (stretch 8x), >= 1000x SciPy | "
+                 f"C loop, {marg / sp['per_s']:.0f}x SciPy{spread} | >= 5x C (stretch 8x), >= 1000x SciPy | "
                  f"{_met(marg >= 5 * c['per_s'] and marg >= 1000 * sp['per_s'])}"
                  f"{', stretch met' if marg >= 8 * c['per_s'] else ''} |")
     rollouts = 4 * sw["samples"]

@@ -148,11 +148,10 @@ def add_engine_options(sp, default: str = "fast", dt: float = Engine.dt):
     """``--engine``, ``--engine-dt``: the fast engine (fixed steps checked per member) or
     the adaptive path; ``dt`` the default base step."""
     sp.add_argument("--engine", default=default, choices=list(ENGINES),
-                    help="fast: fixed Runge-Kutta steps, each run checked against the accuracy contract "
-                         "(criteria within 1e-3) against a run at 1.5 times the step, "
-                         "and re-run at half the step, "
-                         "then on the adaptive path, when it misses it; adaptive: every run on the "
-                         f"adaptive path (default {default})")
+                    help="fast: fixed Runge-Kutta steps, each run's criteria checked (within 1e-3, "
+                         "the accuracy contract) against a run at 1.5 times the step, and re-run at "
+                         "half the step, then on the adaptive path, when they miss; adaptive: every "
+                         f"run on the adaptive path (default {default})")
     sp.add_argument("--engine-dt", type=number, default=dt, metavar="S",
                     help=f"the fast engine's base step (default {dt:g} s)")
     sp.add_argument("--dtype", default="float64", choices=list(DTYPES),
