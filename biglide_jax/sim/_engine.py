@@ -86,7 +86,7 @@ same arrays as :func:`~biglide_jax.sim.run_stacked`, the adaptive diffrax path, 
    the :math:`1.5h` run in float64, and the same check compares them. The difference then
    holds the single-precision run's rounding error itself, not the difference of two
    runs' rounding (rounding that both would share, such as that of the constants or of
-   the sample times, would cancel there), next to the truncation error the doubling
+   the sample times, would cancel there), next to the truncation error the check
    measures. A member that misses it is run again at :math:`h` in float64 and goes on as
    in 1.-3.; ``float32`` says whose result was reported. Measured on the throughput
    problem's gain rows: every run within the contract (IAE_y, 1e-6 m s, is off by up to
@@ -522,10 +522,11 @@ def run_members(plants, controller, gains, trajectories, *, engine="fast",
     # Level k runs n_fine 2^k equal steps (at most dt at level 0); the base check's
     # partner, near_steps(n_fine).
     n_fine = max(2, int(np.ceil(horizon / eng.dt - 1e-9)))  # so that the partner has fewer
-    run = lambda level, members, bar=None, dtype=None: _fixed_pass(
-        args, starts, members, controller, eng.method, n_fine * 2 ** level, eng.lanes, bar, dtype)
+    steps = lambda n_steps, members, bar=None, dtype=None: _fixed_pass(
+        args, starts, members, controller, eng.method, n_steps, eng.lanes, bar, dtype)
+    run = lambda level, members, bar=None, dtype=None: steps(n_fine * 2 ** level, members, bar, dtype)
     every = np.arange(n)
-    near = _fixed_pass(args, starts, every, controller, eng.method, near_steps(n_fine), eng.lanes)
+    near = steps(near_steps(n_fine), every)
     fine = run(0, every, progress, DTYPES[eng.dtype])
     base = base_contract(eng.contract)
     ok, err = step_doubling_check(fine, near, base)
