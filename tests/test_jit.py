@@ -186,3 +186,49 @@ def test_a_program_compiled_for_one_cpu_device_is_loaded_for_the_other(tmp_path)
     assert (second["hits"], second["misses"]) == (1, 0)
     assert first["on"] == [0] and second["on"] == [1]
     assert second["y"] == first["y"]
+
+
+
+CONCURRENT_SCRIPT = textwrap.dedent("""
+    import json, sys, threading
+    import jax, jax.numpy as jnp, numpy as np
+    jax.config.update("jax_compilation_cache_dir", sys.argv[1])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    from jax._src import compiler
+    from biglide_jax.sim import _jit
+    compiled = []
+    backend_compile = compiler.backend_compile_and_load
+    def counted(*args, **kwargs):
+        compiled.append(threading.current_thread().name)
+        return backend_compile(*args, **kwargs)
+    compiler.backend_compile_and_load = counted
+    def f(x):
+        for i in range(60):
+            x = 0.9 * jnp.sin(x) + 0.1 * jnp.tanh(3.0 * x + i)
+        return x
+    program = _jit.jit(f)
+    program(1.0)  # the probe of XLA's options, and the backend started
+    del compiled[:]
+    x = np.linspace(-2.0, 2.0, 64)
+    barrier, out = threading.Barrier(2), {}
+    def run(dev):
+        barrier.wait()
+        out[dev.id] = np.asarray(program(jax.device_put(x, dev))).tolist()
+    threads = [threading.Thread(target=run, args=(d,), name=f"device {d.id}") for d in jax.devices()]
+    [t.start() for t in threads]
+    [t.join() for t in threads]
+    print(json.dumps({"compiled": compiled, "y": [out[0], out[1]]}))
+""")
+
+
+def test_two_threads_asking_for_one_program_at_once_compile_it_once(tmp_path):
+    # Two threads ask for one program at once, on two CPU devices (so one cache key,
+    # share_executables_across_devices): one compiles it, the other waits and loads it
+    # from the cache (sim/_jit.compile_each_program_once); without it both compile.
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    proc = subprocess.run([sys.executable, "-c", CONCURRENT_SCRIPT, str(tmp_path)], env=env,
+                          capture_output=True, text=True, timeout=300, check=True)
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert len(out["compiled"]) == 1, out["compiled"]
+    assert out["y"][0] == out["y"][1]

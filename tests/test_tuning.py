@@ -18,6 +18,7 @@ but for one short run on the elastic plant (three tuning steps that lower the ob
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 
@@ -406,6 +407,30 @@ def test_the_first_step_is_the_measurements_gradient(elastic_problem, tmp_path, 
     # one compiling call and MEASURE_REPEATS timed ones, then the steps after the first
     assert len(calls) == 1 + tu._optimise.MEASURE_REPEATS + len(plain) - 1
     assert state["timings"]["forward_grad_s"] > 0
+
+
+def test_a_warmed_objective_tunes_as_a_cold_one(elastic_problem, tmp_path):
+    """``biglide tune`` builds its problem with ``warm=True``: the first gradient step's
+    program is run once, in a thread of its own, while the references are computed, and
+    the first gradient waits for it. It changes no number: the same history as the
+    problem built without it."""
+    p = elastic_problem
+    plain = tu.optimise(p, out_dir=tmp_path / "plain", progress=False, measure=False)["history"]
+    warmed = tu.build_problem(p.config, PARAMS, references=p.objective.references, warm=True)
+    obj = warmed.objective
+    assert obj._warming is not None
+    # what the thread runs, here in this thread, where an error would surface
+    obj._warm_gradient(warmed.raw0, warmed.eps_at(0), p.config.grad_mode)
+    state = tu.optimise(warmed, out_dir=tmp_path / "warmed", progress=False, measure=False)
+    assert obj._warming is None  # joined by the first gradient
+    timing = ("wall_s", "step_s", "rollouts")
+    same = lambda hist: [{k: v for k, v in r.items() if k not in timing} for r in hist]
+    assert same(state["history"]) == same(plain)
+    # nothing to warm where the tune takes no step, or measures both modes first
+    for change in (dict(steps=0), dict(grad_mode="auto")):
+        cfg = dataclasses.replace(p.config, **change)
+        assert tu.build_problem(cfg, PARAMS, references=p.objective.references,
+                                warm=True).objective._warming is None
 
 
 def test_the_reference_tolerance_asked_for_is_the_reference_solver(problem):

@@ -24,6 +24,13 @@ Three choices, made once here for every program the library compiles:
   for device 0 is loaded, with device 1's options, from the cache for device 1. An
   elastic smc-bs pass of 64 members compiled in 3.8 s on device 1 without it and loaded
   in 0.29 s with it, its numbers equal bit for bit (BENCHMARKS.md, log row 80).
+- **One compilation of a program asked for twice at once.** Two threads that miss the
+  persistent cache on one key before either has written it would both compile it:
+  ``biglide tune``'s gradient thread and its comparison thread ask for the objective's
+  first fixed-step programs at the same moment, on two devices. With
+  :func:`compile_each_program_once` one compiles and the other waits for it and loads
+  its executable; programs of different keys compile side by side as before
+  (``tests/test_jit.py``; BENCHMARKS.md, log row 90).
 - **No wait for the result.** ``equinox.filter_jit`` blocks until each call's result is
   ready (so that its runtime errors surface at the call), which serialises the calls the
   drivers dispatch to one device after another: a batch split over the two CPU devices
@@ -40,6 +47,7 @@ from __future__ import annotations
 
 import copy
 import functools
+import threading
 
 import equinox as eqx
 import jax
@@ -47,6 +55,8 @@ import numpy as np
 # JAX's persistent-cache key, which share_executables_across_devices wraps (private: JAX
 # offers no public setting for it)
 from jax._src import cache_key as _cache_key
+# and the compiler's cache write, which compile_each_program_once wraps
+from jax._src import compiler as _compiler
 from jax._src.lib import xla_client as _xla_client
 
 from ._traced import Store, eligible, join
@@ -103,6 +113,47 @@ def share_executables_across_devices() -> bool:
 
 
 share_executables_across_devices()  # no backend is started: only a function is replaced
+
+
+def compile_each_program_once() -> bool:
+    """Compile a program that two threads ask for at once in one of them only: the
+    other waits for it and loads its executable from the persistent cache.
+
+    JAX looks a program up in the persistent cache, misses, compiles it and writes it; two
+    threads that miss on the same key before either has written it both compile it
+    (``biglide tune`` asks for the objective's first programs in its gradient thread and
+    in its comparison thread at once, on two devices, whose keys are one since
+    :func:`share_executables_across_devices`). Here the compilation of each key holds a
+    lock of that key, and a thread that gets the lock after another has compiled reads
+    the cache first. Programs of different keys still compile side by side.
+
+    Installed when this module is imported (a second call changes nothing); only while
+    the cache is on (JAX takes this path only then). Returns False (and changes nothing)
+    where this JAX's compiler module has not the two functions it wraps."""
+    original = getattr(_compiler, "_compile_and_write_cache", None)
+    read = getattr(_compiler, "_cache_read", None)
+    if original is None or read is None or getattr(original, "_biglide_once", False):
+        return original is not None and read is not None
+    locks, guard = {}, threading.Lock()
+
+    @functools.wraps(original)
+    def compile_once(backend, computation, executable_devices, compile_options, host_callbacks,
+                     module_name, cache_key):
+        with guard:
+            lock = locks.setdefault(cache_key, threading.Lock())
+        with lock:
+            executable, _ = read(module_name, cache_key, compile_options, backend, executable_devices)
+            if executable is not None:
+                return executable
+            return original(backend, computation, executable_devices, compile_options,
+                            host_callbacks, module_name, cache_key)
+
+    compile_once._biglide_once = True
+    _compiler._compile_and_write_cache = compile_once
+    return True
+
+
+compile_each_program_once()
 
 
 def jit(fn, *, compiler_options: tuple | None = REGION_COPIES, **jit_kwargs):

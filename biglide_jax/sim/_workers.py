@@ -158,3 +158,23 @@ def overlapped(fn, items, *, in_flight: int = IN_FLIGHT, name: str = "biglide-bl
                 yield running.pop(future), future.result()
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
+
+
+class Ahead:
+    """``fn(*args)`` started now in a thread of its own, for work done ahead of the call
+    that needs it (a program compiled while the caller computes something else):
+    :meth:`join` waits for it. What ``fn`` returns or raises is dropped: the call that
+    needs the work does it again where it was not done, and raises there."""
+
+    def __init__(self, fn, *args, name: str = "biglide-ahead"):
+        def run():
+            try:
+                fn(*args)
+            except Exception:  # the later call raises it, in its caller's thread
+                pass
+
+        self._thread = threading.Thread(target=run, name=name, daemon=True)
+        self._thread.start()
+
+    def join(self):
+        self._thread.join()

@@ -186,6 +186,18 @@ class TuneConfig:
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
 
+def _eps_at(c: TuneConfig, param, step: int):
+    """The fixed tanh width at ``step`` (annealed geometrically when asked); None where eps
+    is tuned or the law has no switching."""
+    if c.tune_eps or not param.has_switching:
+        return None
+    if c.eps_final is None:
+        return float(c.eps)
+    if c.steps <= 1:
+        return float(c.eps_final)
+    frac = min(step, c.steps - 1) / (c.steps - 1)
+    return float(c.eps * (c.eps_final / c.eps) ** frac)
+
 
 @dataclasses.dataclass
 class Problem:
@@ -201,15 +213,7 @@ class Problem:
 
     def eps_at(self, step: int):
         """The fixed tanh width at ``step`` (annealed geometrically when asked)."""
-        c = self.config
-        if c.tune_eps or not self.param.has_switching:
-            return None
-        if c.eps_final is None:
-            return float(c.eps)
-        if c.steps <= 1:
-            return float(c.eps_final)
-        frac = min(step, c.steps - 1) / (c.steps - 1)
-        return float(c.eps * (c.eps_final / c.eps) ** frac)
+        return _eps_at(self.config, self.param, step)
 
     @property
     def final_eps(self):
@@ -220,8 +224,11 @@ class Problem:
         return self.param.gains(jnp.asarray(raw), eps)
 
 
-def build_problem(config: TuneConfig, params=None, *, references=None) -> Problem:
-    """Parameterisation, objective (with its baseline references) and start point."""
+def build_problem(config: TuneConfig, params=None, *, references=None, warm: bool = False) -> Problem:
+    """Parameterisation, objective (with its baseline references) and start point.
+
+    ``warm``: compile the first gradient step's program in a thread of its own while the
+    references are computed (``biglide tune``; the objective's ``warm_gradient``)."""
     config.check()
     params = paper_params() if params is None else params
     scen = parse_scenarios(None, params) if not config.scenarios else tuple(
@@ -232,13 +239,6 @@ def build_problem(config: TuneConfig, params=None, *, references=None) -> Proble
     param = make_parameterisation(ctrl, radius, strict=config.strict, tune_eps=config.tune_eps,
                                   eps_floor=config.eps_floor, switching_max=config.switching_max,
                                   poses=poses)
-    obj = Objective(config.controller, params, config.plant, scen, param,
-                    measurement=config.measurement, friction=config.friction,
-                    iae_weight=config.iae_weight, aggregation=config.objective,
-                    temperature=config.temperature, cvar_alpha=config.cvar_alpha,
-                    fail_penalty=config.fail_penalty, survival_weight=config.survival_weight,
-                    normalise=config.normalise, omega=config.omega, references=references,
-                    engine=config.engine_settings())
     # Start at pole placement (for a pose-dependent family at the parameterisation's reference
     # pose, made feasible at every start pose); eps as set.
     g0 = param.initial_gains(config.omega)
@@ -249,6 +249,16 @@ def build_problem(config: TuneConfig, params=None, *, references=None) -> Proble
         raise ConfigError(f"the pole-placement start (omega = {config.omega:g} rad/s) is outside the "
                           f"pole bound {radius:g} rad/s; lower --omega")
     raw0 = param.raw_from_gains(g0)
+    # the first step: at raw0, eps_at(0), the configured mode ("auto" measures both)
+    first_step = ((raw0, _eps_at(config, param, 0), config.grad_mode)
+                  if warm and config.steps > 0 and config.grad_mode != "auto" else None)
+    obj = Objective(config.controller, params, config.plant, scen, param,
+                    measurement=config.measurement, friction=config.friction,
+                    iae_weight=config.iae_weight, aggregation=config.objective,
+                    temperature=config.temperature, cvar_alpha=config.cvar_alpha,
+                    fail_penalty=config.fail_penalty, survival_weight=config.survival_weight,
+                    normalise=config.normalise, omega=config.omega, references=references,
+                    engine=config.engine_settings(), warm_gradient=first_step)
     return Problem(config, params, scen, param, obj, raw0, radius)
 
 

@@ -61,11 +61,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..sim._batch import LANES, criteria_rows, run_batch, stack
+from ..sim._batch import LANES, batch_devices, criteria_rows, run_batch, stack
 from ..sim._closedloop import SolverConfig
 from ..sim._engine import Engine, as_engine, run_members, step_doubling_check
 from ..sim._jit import jit
 from ..sim._traced import Constant
+from ..sim._workers import Ahead
 from ..controllers import DEFAULT_OMEGA, make_controller
 from .._errors import ConfigError
 from ..studies._simulate import make_plant
@@ -166,6 +167,11 @@ class Objective:
     Build it once (it compiles on first use); ``value``/``value_and_grad`` take the raw
     parameters of an :class:`~biglide_jax.controllers.AbstractParameterisation` and the
     fixed tanh width ``eps``.
+
+    ``warm_gradient``: ``(raw, eps, mode)`` of the first adaptive gradient to be asked
+    for, whose program is then traced and compiled in a thread of its own while the
+    baseline's references are computed (on a cold start its trace and compilation, about
+    28 s for smc-bs, would otherwise follow them); the first gradient waits for it.
     """
 
     def __init__(self, controller: str, params, plant: str, scenarios, param, *,
@@ -173,7 +179,8 @@ class Objective:
                  aggregation="mean", temperature=DEFAULT_TEMPERATURE, cvar_alpha=DEFAULT_CVAR_ALPHA,
                  fail_penalty=DEFAULT_FAIL_PENALTY, survival_weight=DEFAULT_SURVIVAL_WEIGHT,
                  normalise="total", omega=DEFAULT_OMEGA,
-                 solver: SolverConfig = SolverConfig(), engine=TUNE_ENGINE, references=None):
+                 solver: SolverConfig = SolverConfig(), engine=TUNE_ENGINE, references=None,
+                 warm_gradient=None):
         if aggregation not in AGGREGATIONS:
             raise ConfigError(f"unknown objective {aggregation!r}; allowed: {', '.join(AGGREGATIONS)}")
         if normalise not in NORMALISATIONS:
@@ -212,9 +219,12 @@ class Objective:
         self._counting = threading.Lock()  # biglide tune runs its comparison in a thread
         self.nonfinite_grad_entries = 0  # gradient entries zeroed for being NaN / inf
         self.fallbacks = 0  # scenario gradients the fast engine could not verify (run adaptive)
+        self._build()
+        self._warming = None
+        if warm_gradient is not None:
+            self._warming = Ahead(self._warm_gradient, *warm_gradient, name="biglide-warm-gradient")
         self.references = references if references is not None else self._references()
         self._set_scales()
-        self._build()
 
     def count_rollouts(self, k: int):
         """Add ``k`` to :attr:`rollouts` (under a lock: the comparison of ``biglide tune``
@@ -262,12 +272,12 @@ class Objective:
             s_iae = np.where(ok, np.maximum(iae, 0.01 * self.iae_scale), self.iae_scale)
             s_isv = np.where(ok, np.maximum(isv, 0.01 * self.isv_scale), self.isv_scale)
         self._s_iae, self._s_isv = jnp.asarray(s_iae), jnp.asarray(s_isv)
+        self._scales = np.asarray(self._s_iae), np.asarray(self._s_isv)
 
     # ------------------------------------------------------------------ compiled parts
     def _build(self):
         self._spec = CostSpec(self.iae_weight, self.fail_penalty, self.horizon, self.survival_weight)
         self._param_arg = Constant(self.param)  # hashed and keyed by its content (sim/_traced.py)
-        self._scales = np.asarray(self._s_iae), np.asarray(self._s_isv)
         self._gathered = {}  # lanes -> the scenarios' stacked arrays at those lanes
 
         def agg(J):
@@ -363,6 +373,18 @@ class Objective:
         tol = {} if same else dict(rtol=rtol, atol=self.solver.atol * (rtol / self.solver.rtol))
         return dataclasses.replace(self.solver, differentiation=mode, **tol)
 
+    def _warm_gradient(self, raw, eps, mode):
+        """Trace and compile the adaptive gradient's program of ``mode`` for ``raw`` and
+        ``eps`` (their shapes: the scales are placeholders), by running it once, on the
+        device the gradient steps will use (:func:`~biglide_jax.sim.on_devices`' first)."""
+        program = _JACOBIANS if mode == "forward" else _GRADIENTS
+        ones = jnp.ones(self.n)
+        with jax.default_device(batch_devices()[0]):
+            out = program(self._spec, self.ctrl, self._param_arg, jnp.asarray(raw, dtype=float),
+                          self._eps(eps), self._plants_st, self._trajs_st, ones, ones,
+                          self.gradient_solver(mode))
+        jax.block_until_ready(out)
+
     def _adaptive_gradients(self, raw, eps, mode, redo, rtol):
         """Per-scenario gradients and metrics of the scenarios ``redo`` on the adaptive path.
 
@@ -371,6 +393,9 @@ class Objective:
         differently (BENCHMARKS.md, log row 65), so a scenario's numbers are those of the
         full adaptive batch whichever others are recomputed with it.
         """
+        if self._warming is not None:  # its program, compiled while the references ran
+            self._warming.join()
+            self._warming = None
         lanes = np.where(np.isin(np.arange(self.n), redo), np.arange(self.n), redo[0])
         program = _JACOBIANS if mode == "forward" else _GRADIENTS
         solver = self.gradient_solver(mode, rtol)

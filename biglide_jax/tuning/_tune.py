@@ -54,7 +54,7 @@ def run_tune(config: TuneConfig, out_dir, *, params=None, resume=True, progress=
     out.mkdir(parents=True, exist_ok=True)
     if not resume and (out / CHECKPOINT).exists():
         (out / CHECKPOINT).unlink()
-    problem = build_problem(config, params)
+    problem = build_problem(config, params, warm=True)
     obj = problem.objective
     if log:
         log(f"{config.controller} on the {config.plant} plant, {obj.n} scenarios; references from "
