@@ -7,6 +7,7 @@ import sys
 import textwrap
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -232,3 +233,13 @@ def test_two_threads_asking_for_one_program_at_once_compile_it_once(tmp_path):
     out = json.loads(proc.stdout.strip().splitlines()[-1])
     assert len(out["compiled"]) == 1, out["compiled"]
     assert out["y"][0] == out["y"][1]
+
+
+def test_a_program_with_compiler_options_runs_inside_a_users_jit():
+    # JAX takes compiler options at the top level only: inside another trace the
+    # library's program is a plain nested jit (the enclosing program's options hold)
+    program = _jit.jit(lambda x: jnp.sin(x) * 2.0 + x, compiler_options=_jit.QUICK_COMPILE)
+    x = jnp.linspace(0.0, 1.0, 8)
+    inside = jax.jit(lambda y: program(y) + 1.0)(x)
+    np.testing.assert_allclose(inside, program(x) + 1.0, rtol=1e-15)
+    assert _jit.accepted_options(_jit.QUICK_COMPILE)  # this XLA knows the option

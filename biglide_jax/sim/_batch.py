@@ -24,7 +24,7 @@ from jax.sharding import Mesh
 
 from .._errors import ConfigError
 from ._closedloop import Rollout, SolverConfig, failure_reason, rollout
-from ._jit import filter_jit
+from ._jit import QUICK_COMPILE, filter_jit
 
 METRIC_KEYS = ("iae", "isv", "failure", "t_end")
 # Members from which vmapped_rollout carries the state as rows (compiled with XLA's
@@ -75,7 +75,7 @@ def _vmapped(plants, controller, gains, trajectories, *, start, sample_rate, sol
     return vmap_members(one, batch_size(plants), (0, 0, 0), plants, gains, trajectories)
 
 
-_VMAPPED = {"rows": filter_jit(_vmapped), "arrays": filter_jit(_vmapped, compiler_options=None)}
+_VMAPPED = {"rows": filter_jit(_vmapped), "arrays": filter_jit(_vmapped, compiler_options=QUICK_COMPILE)}
 
 
 def vmap_members(fn, n: int, in_axes, *args):

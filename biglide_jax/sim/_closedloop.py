@@ -44,7 +44,7 @@ from ..controllers import AbstractController
 from ..plants import AbstractPlant
 from ..trajectories import AbstractTrajectory, Hold, RefSample
 from ._crossing import bisect_crossing, hermite, rk4_tableau, step_back
-from ._jit import filter_jit, traced_once
+from ._jit import QUICK_COMPILE, filter_jit, traced_once
 from ._solver import SOLVERS, SolverConfig
 
 __all__ = [
@@ -477,7 +477,8 @@ def _linearised_eigenvalues(plant, controller, gains, P0):
     return jnp.linalg.eigvals(A), flag
 
 
-# XLA's default options: these are called inside other programs too (jax.jit takes
-# compiler options at the top level only), and are too small for the option to matter.
-_linearised_jit = filter_jit(_linearised_eigenvalues, compiler_options=None)
-_equilibrium_jit = filter_jit(equilibrium_state, compiler_options=None)
+# One-shot programs (a root solve and a Jacobian), compiled for a short compilation
+# (sim/_jit.py, QUICK_COMPILE); inside other programs they take those programs' options
+# (jax.jit takes compiler options at the top level only).
+_linearised_jit = filter_jit(_linearised_eigenvalues, compiler_options=QUICK_COMPILE)
+_equilibrium_jit = filter_jit(equilibrium_state, compiler_options=QUICK_COMPILE)

@@ -63,6 +63,9 @@ from ._traced import Store, eligible, join
 
 # The default options of XLA's compiler for the library's programs (module docstring).
 REGION_COPIES = (("xla_cpu_copy_insertion_use_region_analysis", True),)
+# XLA's CPU code for small batches, where compiling costs more than running (module
+# docstring): its loop-fusion emitters off.
+QUICK_COMPILE = (("xla_cpu_use_fusion_emitters", False),)
 
 
 @functools.cache
@@ -159,14 +162,23 @@ compile_each_program_once()
 def jit(fn, *, compiler_options: tuple | None = REGION_COPIES, **jit_kwargs):
     """``jax.jit(fn, **jit_kwargs)`` compiled with the accepted part of
     ``compiler_options`` (``(name, value)`` pairs; ``None``: XLA's defaults). The program
-    is made at the first call, not here, so that importing the library starts no backend."""
+    is made at the first call, not here, so that importing the library starts no backend.
+    Called inside another program's trace (a user's ``jax.jit`` around a library
+    function) it is a nested ``jax.jit`` without options, since JAX takes compiler
+    options at the top level only: the enclosing program's hold."""
 
     @functools.cache
     def compiled():
         return jax.jit(fn, compiler_options=xla_options(compiler_options), **jit_kwargs)
 
+    @functools.cache
+    def nested():
+        return jax.jit(fn, **jit_kwargs)
+
     @functools.wraps(fn)
     def call(*args, **kwargs):
+        if compiler_options and any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((args, kwargs))):
+            return nested()(*args, **kwargs)
         return compiled()(*args, **kwargs)
 
     call.lower = lambda *args, **kwargs: compiled().lower(*args, **kwargs)
