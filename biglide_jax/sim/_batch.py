@@ -59,8 +59,9 @@ def vmapped_rollout(plants, controller, gains, trajectories, *, start="equilibri
     The state layout follows the batch size (:func:`vmap_layout`: rows from
     :data:`ROW_LAYOUT_MIN` members on, arrays below; the figures are beside it); one
     member runs unvmapped (:func:`vmap_members`). The row-state program is compiled with
-    XLA's region-based copy insertion, the array-state one without
-    (:mod:`biglide_jax.sim._jit`: each is faster so)."""
+    XLA's region-based copy insertion, the array-state one without, and for a short
+    compilation (:mod:`biglide_jax.sim._jit`, ``QUICK_COMPILE``: its calls of a few
+    members run briefly)."""
     layout = vmap_layout(batch_size(plants))
     return _VMAPPED[layout](plants, controller, gains, trajectories, start=start,
                             sample_rate=sample_rate, solver=solver, n_save=n_save, layout=layout)

@@ -1,6 +1,6 @@
 """Compilation of the batch programs: :func:`jit` and :func:`filter_jit`.
 
-Three choices, made once here for every program the library compiles:
+The choices, made once here for every program the library compiles:
 
 - **XLA's copy insertion with region analysis**
   (``xla_cpu_copy_insertion_use_region_analysis``, :data:`REGION_COPIES`). A solve is a
@@ -12,10 +12,23 @@ Three choices, made once here for every program the library compiles:
   1,209-1,310 ms, 8,192 members 6.8-7.1 s against 8.8-9.4 s; the tuner's forward-mode
   gradient 165-175 ms against 215-220 ms; the fixed-step passes level or slightly
   faster. With the state as arrays (below 640 members, ``_batch.ROW_LAYOUT_MIN``) it is
-  3-8 % slower at 64-256 members, so that program is compiled without it
-  (``compiler_options=None``), as is the tuner's objective (11 % slower with it). The
+  3-8 % slower at 64-256 members, so that program is compiled without it (with
+  :data:`QUICK_COMPILE`, below), as is the tuner's objective (11 % slower with it). The
   option is set per program (``jax.jit``'s ``compiler_options``), so the user's process
   and ``XLA_FLAGS`` are left alone; an XLA that does not know it compiles without it.
+- **A short compilation for programs that run briefly** (:data:`QUICK_COMPILE`: XLA's
+  loop-fusion emitters off, ``xla_cpu_use_fusion_emitters``): the adaptive path's
+  small-batch program (the array state, below 640 members; a cold ``biglide reproduce``
+  compiles 23 of them, one per controller, plant and measurement, for calls of 8
+  members) and the one-shot eigenvalue and equilibrium programs. Measured on the
+  adaptive study program of 8 members (``/work/exp25/comp2.py``, a fresh process each, no
+  cache): XLA's compilation 5.3, 5.1 and 5.4 s against 2.9, 2.5 and 2.8 s for elastic
+  smc-bs, rigid ctc and elastic pid-joint, its runs 97-105, 16-19 and 102-121 ms against
+  109-144, 14-15 and 94-137 ms; the criteria equal to rounding amplified by the adaptive
+  steps (up to 4e-6 relative, within rtol 1e-7's noise). The throughput programs keep
+  the emitters (30 % faster with them, log row 14), and so does the tuner's gradient,
+  whose gradient of failure times moved by 7 % without them (its compilation no
+  shorter, 6.8-9.7 against 9.4-9.8 s). BENCHMARKS.md, log row 90.
 - **One executable for every CPU device.** The engine runs each program on every CPU
   device (one per core), and JAX compiles a program once per device: its persistent
   cache's key holds the device assignment on CPU (on GPU it does not). XLA's CPU code
