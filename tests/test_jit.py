@@ -172,16 +172,22 @@ DEVICES_SCRIPT = textwrap.dedent("""
 """)
 
 
+def _in_two_device_process(script, cache_dir):
+    """The last stdout line (JSON) of ``script`` run with two CPU devices, in a process of
+    its own with the compilation cache ``cache_dir``."""
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    proc = subprocess.run([sys.executable, "-c", script, str(cache_dir)], env=env,
+                          capture_output=True, text=True, timeout=300, check=True)
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
 def test_a_program_compiled_for_one_cpu_device_is_loaded_for_the_other(tmp_path):
     # Two CPU devices in a process of their own, with a cache of its own: device 0
     # compiles, device 1 loads that executable (sim/_jit.share_executables_across_devices),
     # runs it on device 1 and gets the same numbers. JAX's own key, which holds the
     # device assignment on CPU, would compile it again (a miss on device 1).
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
-    env.pop("JAX_COMPILATION_CACHE_DIR", None)
-    proc = subprocess.run([sys.executable, "-c", DEVICES_SCRIPT, str(tmp_path)], env=env,
-                          capture_output=True, text=True, timeout=300, check=True)
-    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    out = _in_two_device_process(DEVICES_SCRIPT, tmp_path)
     first, second = out["0"], out["1"]
     assert first["hits"] == 0 and first["misses"] >= 1  # with the probe of XLA's options
     assert (second["hits"], second["misses"]) == (1, 0)
@@ -226,11 +232,7 @@ def test_two_threads_asking_for_one_program_at_once_compile_it_once(tmp_path):
     # Two threads ask for one program at once, on two CPU devices (so one cache key,
     # share_executables_across_devices): one compiles it, the other waits and loads it
     # from the cache (sim/_jit.compile_each_program_once); without it both compile.
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
-    env.pop("JAX_COMPILATION_CACHE_DIR", None)
-    proc = subprocess.run([sys.executable, "-c", CONCURRENT_SCRIPT, str(tmp_path)], env=env,
-                          capture_output=True, text=True, timeout=300, check=True)
-    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    out = _in_two_device_process(CONCURRENT_SCRIPT, tmp_path)
     assert len(out["compiled"]) == 1, out["compiled"]
     assert out["y"][0] == out["y"][1]
 
