@@ -60,6 +60,7 @@ from __future__ import annotations
 
 import copy
 import functools
+import inspect
 import threading
 
 import equinox as eqx
@@ -145,24 +146,29 @@ def compile_each_program_once() -> bool:
 
     Installed when this module is imported (a second call changes nothing); only while
     the cache is on (JAX takes this path only then). Returns False (and changes nothing)
-    where this JAX's compiler module has not the two functions it wraps."""
+    where this JAX's compiler module has not the two functions it wraps, with the
+    arguments it reads."""
     original = getattr(_compiler, "_compile_and_write_cache", None)
     read = getattr(_compiler, "_cache_read", None)
     if original is None or read is None or getattr(original, "_biglide_once", False):
         return original is not None and read is not None
+    signature = inspect.signature(original)
+    wanted = ("backend", "executable_devices", "compile_options", "module_name", "cache_key")
+    if not all(name in signature.parameters for name in wanted):
+        return False
     locks, guard = {}, threading.Lock()
 
     @functools.wraps(original)
-    def compile_once(backend, computation, executable_devices, compile_options, host_callbacks,
-                     module_name, cache_key):
+    def compile_once(*args, **kwargs):
+        a = signature.bind(*args, **kwargs).arguments
         with guard:
-            lock = locks.setdefault(cache_key, threading.Lock())
+            lock = locks.setdefault(a["cache_key"], threading.Lock())
         with lock:
-            executable, _ = read(module_name, cache_key, compile_options, backend, executable_devices)
+            executable, _ = read(a["module_name"], a["cache_key"], a["compile_options"], a["backend"],
+                                 a["executable_devices"])
             if executable is not None:
                 return executable
-            return original(backend, computation, executable_devices, compile_options,
-                            host_callbacks, module_name, cache_key)
+            return original(*args, **kwargs)
 
     compile_once._biglide_once = True
     _compiler._compile_and_write_cache = compile_once
