@@ -373,16 +373,22 @@ class Objective:
         tol = {} if same else dict(rtol=rtol, atol=self.solver.atol * (rtol / self.solver.rtol))
         return dataclasses.replace(self.solver, differentiation=mode, **tol)
 
+    def _gradient_program(self, raw, eps, mode, rtol, scenarios):
+        """The adaptive gradient's program of ``mode`` (forward: ``jacfwd``; reverse:
+        ``grad``) at ``raw`` and ``eps`` on the stacked ``scenarios`` (plants,
+        trajectories, scales): ``((J, metrics), dJ/draw)`` per scenario."""
+        program = _JACOBIANS if mode == "forward" else _GRADIENTS
+        return program(self._spec, self.ctrl, self._param_arg, raw, self._eps(eps), *scenarios,
+                       self.gradient_solver(mode, rtol))
+
     def _warm_gradient(self, raw, eps, mode):
         """Trace and compile the adaptive gradient's program of ``mode`` for ``raw`` and
         ``eps`` (their shapes: the scales are placeholders), by running it once, on the
         device the gradient steps will use (:func:`~biglide_jax.sim.on_devices`' first)."""
-        program = _JACOBIANS if mode == "forward" else _GRADIENTS
         ones = jnp.ones(self.n)
         with jax.default_device(batch_devices()[0]):
-            out = program(self._spec, self.ctrl, self._param_arg, jnp.asarray(raw, dtype=float),
-                          self._eps(eps), self._plants_st, self._trajs_st, ones, ones,
-                          self.gradient_solver(mode))
+            out = self._gradient_program(jnp.asarray(raw, dtype=float), eps, mode, None,
+                                         (self._plants_st, self._trajs_st, ones, ones))
         jax.block_until_ready(out)
 
     def _adaptive_gradients(self, raw, eps, mode, redo, rtol):
@@ -397,10 +403,7 @@ class Objective:
             self._warming.join()
             self._warming = None
         lanes = np.where(np.isin(np.arange(self.n), redo), np.arange(self.n), redo[0])
-        program = _JACOBIANS if mode == "forward" else _GRADIENTS
-        solver = self.gradient_solver(mode, rtol)
-        (_, metrics), jac = program(self._spec, self.ctrl, self._param_arg, raw, self._eps(eps),
-                                    *self._args(lanes), solver)
+        (_, metrics), jac = self._gradient_program(raw, eps, mode, rtol, self._args(lanes))
         return np.asarray(jac).reshape(self.n, -1), jax.tree.map(np.asarray, metrics)
 
     def _fast_gradients(self, raw, eps):
