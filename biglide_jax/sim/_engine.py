@@ -297,8 +297,13 @@ _CALL_FLOOR = 40
 # devices, one call of 64 lanes per 64 members (lanes_dev.py): 0.54-0.57 s in calls of 32,
 # 0.41-0.42 s in 64, 0.95-0.96 s in 128 (diffrax vmapped, 64 lanes: 0.92-1.27 s); below
 # about 40 lanes a step costs what one of 40 does (_CALL_FLOOR). BENCHMARKS.md, log row 75.
-FALLBACK_LANES = 64
-FALLBACK_QUEUE = 256
+# Since a step's norms are written row by row (log row 91) a step of more lanes costs less
+# per lane (at 256 lanes 60 us an iteration, where it had cost 139), and the 3,466
+# fallback runs of 2,048 sweep samples took 2.29-3.01 s on 128 lanes with queues of 512
+# against 2.90-3.12 s on 64 with queues of 256 (4.06-4.40 s before that change). A
+# member's numbers do not depend on the lanes or the queue of its call (log row 91).
+FALLBACK_LANES = 128
+FALLBACK_QUEUE = 512
 
 
 def _call_cost(size):

@@ -113,6 +113,30 @@ def _select(mask, new, old, batch_last):
     return jax.tree.map(one, new, old)
 
 
+# The step's norms over the state's rows are sums of its rows, written out, not
+# reductions along axis 0: XLA's CPU code reduced each lane's column in a loop of its
+# own and recomputed the fused producers (the error estimate, the candidate's finiteness)
+# for every row, a quadratic fusion that took more time than the six evaluations of the
+# field (at 256 lanes, 60 against 139 us an iteration with the refill's test below;
+# BENCHMARKS.md, log row 91).
+def _rms_columns(X):
+    """The root mean square of each column of the batch-last ``X``, row by row."""
+    rs = rows(X)
+    acc = rs[0] * rs[0]
+    for r in rs[1:]:
+        acc = acc + r * r
+    return jnp.sqrt(acc / len(rs))
+
+
+def _finite_columns(*Xs):
+    """Whether every entry of each column of the batch-last arrays ``Xs`` is finite."""
+    ok = None
+    for X in Xs:
+        for r in rows(X):
+            ok = jnp.isfinite(r) if ok is None else ok & jnp.isfinite(r)
+    return ok
+
+
 def integrate_adaptive(plant, controller, gains, trajectory, x0, c0, flag0, count=None,
                        method="tsit5", rtol=1e-7, atol=1e-10, max_steps=20000, lanes=None):
     """The first ``count`` (default: all; may be traced) of ``N`` stacked members (as for
@@ -154,10 +178,11 @@ def integrate_adaptive(plant, controller, gains, trajectory, x0, c0, flag0, coun
         h_try = jnp.minimum(h, T - t)
         last = h_try >= T - t
         Z1, K7, err = step(field(s["lane"], s["coef"]), t, h_try, Z, K1)
-        finite = jnp.all(jnp.isfinite(Z1), axis=0) & jnp.all(jnp.isfinite(err), axis=0)
-        scale = atol + rtol * jnp.maximum(jnp.abs(Z), jnp.abs(jnp.where(finite[None, :], Z1, Z)))
-        e = jnp.sqrt(jnp.mean(jnp.square(err / scale), axis=0))
-        e = jnp.where(finite, e, jnp.inf)
+        finite = _finite_columns(Z1, err)
+        # (a non-finite candidate's norm is replaced by inf just below, so its scale need
+        # not be guarded)
+        e = jnp.where(finite, _rms_columns(err / (atol + rtol * jnp.maximum(jnp.abs(Z), jnp.abs(Z1)))),
+                      jnp.inf)
         accept = active & (e < 1.0)
         inv = jnp.where(e > 0.0, 1.0 / e, jnp.inf)
         factor = jnp.clip(_SAFETY * inv ** exponent,
@@ -223,13 +248,19 @@ def integrate_adaptive(plant, controller, gains, trajectory, x0, c0, flag0, coun
             solver=s["solver"] & ~load, steps=jnp.where(load, 0, s["steps"]),
             active=s["active"] | load, done=jnp.zeros((L,), bool))
 
-    def body(s):
+    def due(s):
         stopped = jnp.sum(s["done"].astype(jnp.int32))
-        due = (stopped >= _REFILL_AT * L) | ((stopped > 0) & ~jnp.any(s["active"]))
-        return advance(jax.lax.cond(due, refill, lambda s_: s_, s))
+        return (stopped >= _REFILL_AT * L) | ((stopped > 0) & ~jnp.any(s["active"]))
 
     def cond(s):
         return jnp.any(s["active"] | s["done"])
+
+    def body(s):
+        # The steps between two refills run in a loop of their own: a conditional refill
+        # tested at every step cost a quarter of a step (XLA's CPU conditional passes the
+        # whole loop state through its branches; 256 lanes, log row 91).
+        s = advance(jax.lax.cond(due(s), refill, lambda s_: s_, s))
+        return jax.lax.while_loop(lambda s_: ~due(s_) & cond(s_), advance, s)
 
     # Every lane starts stopped, with no member: the first iteration gives each its first
     # member through the same code as every later one (the same compiled arithmetic for
