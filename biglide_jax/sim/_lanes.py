@@ -117,7 +117,7 @@ def _select(mask, new, old, batch_last):
 # reductions along axis 0: XLA's CPU code reduced each lane's column in a loop of its
 # own and recomputed the fused producers (the error estimate, the candidate's finiteness)
 # for every row, a quadratic fusion that took more time than the six evaluations of the
-# field (at 256 lanes, 60 against 139 us an iteration with the refill's test below;
+# field (at 256 lanes, with the refill's test below, 60 against 139-166 us an iteration;
 # BENCHMARKS.md, log row 91).
 def _rms_columns(X):
     """The root mean square of each column of the batch-last ``X``, row by row."""
@@ -257,8 +257,8 @@ def integrate_adaptive(plant, controller, gains, trajectory, x0, c0, flag0, coun
 
     def body(s):
         # The steps between two refills run in a loop of their own: a conditional refill
-        # tested at every step cost a quarter of a step (XLA's CPU conditional passes the
-        # whole loop state through its branches; 256 lanes, log row 91).
+        # tested at every step cost about a quarter of a step even where it did nothing
+        # (130 against 166 us an iteration at 256 lanes; log row 91).
         s = advance(jax.lax.cond(due(s), refill, lambda s_: s_, s))
         return jax.lax.while_loop(lambda s_: ~due(s_) & cond(s_), advance, s)
 
