@@ -95,32 +95,32 @@ def test_a_failure_is_located_at_the_crossing():
 
 def test_a_member_does_not_depend_on_its_lane_or_its_call_mates(elastic_batch):
     # every operation is elementwise along the lanes; the loop runs until the slowest lane
-    # stops, and a stopped lane is frozen: the same member first and last of a call of 8
-    # lanes, in another lane of the fixture's call, and queued on 8 lanes among 16 members
-    # (each lane taking the next member when its own stops) gives the same numbers bit
-    # for bit, and so does that queue on 16 lanes (the engine's calls of the fallback
-    # have 8 or 128 lanes, its queues 8 or 512 members). The calls have a multiple of 8
+    # stops, and a stopped lane is frozen: 16 members on 16 lanes (the same member first
+    # and last of the first eight, others in other lanes than in the fixture's call) and
+    # the same 16 queued on 8 lanes (each lane taking the next member when its own stops)
+    # give the same numbers bit for bit (the engine's calls of the fallback have 8 or 128
+    # lanes, its queues 8 or 512 members; two calls, not three: each compiles a program
+    # of its own, about 10 s of the suite). The calls have a multiple of 8
     # lanes, as every call of the engine does: in a call of 6, XLA's CPU code rounds lanes 4 and 5 differently
     # (member 3 in lanes 0 and 5: IAE_x 4.5948610e-05 against 4.5948588e-05; calls of 7,
     # 10, 12, 20 and 24 copies of one member were lane-free; BENCHMARKS.md, log row 76).
     out, _, members = elastic_batch
     ctrl = bj.make_controller("smc-bs", PARAMS)
     order = [3, 0, 1, 2, 4, 5, 1, 3]
-    moved, _ = _lanes([members[i][0] for i in order], ctrl, [members[i][1] for i in order],
-                      [members[i][2] for i in order])
     queue = order + [1, 5, 0, 2, 1, 4, 0, 3]
     queued, _ = _lanes([members[i][0] for i in queue], ctrl, [members[i][1] for i in queue],
                        [members[i][2] for i in queue], lanes=8)
     wide, _ = _lanes([members[i][0] for i in queue], ctrl, [members[i][1] for i in queue],
                      [members[i][2] for i in queue], lanes=16)
     for k in ("iae", "isv", "failure", "t_end"):
-        a, b, q, w = (np.asarray(getattr(r, k)) for r in (moved, out, queued, wide))
+        b, q, w = (np.asarray(getattr(r, k)) for r in (out, queued, wide))
+        a = w[:len(order)]
         np.testing.assert_array_equal(w, q, err_msg=k)
-        np.testing.assert_array_equal(a[0], a[-1], err_msg=k)
+        np.testing.assert_array_equal(a[0], a[7], err_msg=k)
         np.testing.assert_array_equal(a[2], a[6], err_msg=k)
         np.testing.assert_array_equal(a[0], b[3], err_msg=k)
         np.testing.assert_array_equal(a[2], b[1], err_msg=k)
-        np.testing.assert_array_equal(q, a[[order.index(i) for i in queue]], err_msg=k)
+        np.testing.assert_array_equal(w[8:], w[[order.index(i) for i in queue[8:]]], err_msg=k)
 
 
 def test_a_member_out_of_steps_is_flagged_alone():
