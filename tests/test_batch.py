@@ -236,17 +236,28 @@ SHARD_SCRIPT = textwrap.dedent("""
 """)
 
 
-def _run_devices(n):
+def _start_devices(n):
     env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}")
-    out = subprocess.run([sys.executable, "-c", SHARD_SCRIPT], env=env, capture_output=True, text=True,
-                         timeout=600, check=True)
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    return subprocess.Popen([sys.executable, "-c", SHARD_SCRIPT], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def _result(proc):
+    try:
+        out, err = proc.communicate(timeout=600)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        raise
+    assert proc.returncode == 0, err[-3000:]
+    return json.loads(out.strip().splitlines()[-1])
 
 
 def test_sharded_equals_unsharded():
     # one device per core of the 2-core machine (more devices than cores hung XLA's CPU
-    # runtime in the fast engine's program: sim/_runner.py)
-    one, two = _run_devices(1), _run_devices(2)
+    # runtime in the fast engine's program: sim/_runner.py); the two processes at once,
+    # since each spends most of its time compiling on one core
+    procs = [_start_devices(1), _start_devices(2)]
+    one, two = (_result(p) for p in procs)
     assert one["devices"] == 1 and two["devices"] == 2
     assert one["rows"] == two["rows"]
     assert {r["engine"] for r in one["rows"]} >= {"fixed 2 ms"}
