@@ -108,18 +108,23 @@ def run_c(exe, b_t: float, x0, dt: float, reps: int) -> dict:
                 best_s=d["best_s"][0], median_s=d["median_s"][0], steps=int(d["steps"][0]))
 
 
-def c_baseline(exe, b_t: float, ref: dict, reps: int) -> dict:
-    """The largest step of DT_CANDIDATES that meets ACCURACY, then ``reps`` timed runs."""
+def c_step(exe, b_t: float, ref: dict) -> tuple[float | None, list[dict]]:
+    """The largest step of DT_CANDIDATES at which the C loop meets ACCURACY against
+    ``ref`` (None if none does), and what each step tried gave."""
     tried = []
-    chosen = None
     for dt in DT_CANDIDATES:
         r = run_c(exe, b_t, ref["x0"], dt, 1)
         err = rel_errors(r["iae"], r["isv"], ref)
         ok = r["failure"] == 0 and max(abs(e) for e in err) <= ACCURACY
         tried.append(dict(dt=dt, errors=err, ok=ok))
         if ok:
-            chosen = dt
-            break
+            return dt, tried
+    return None, tried
+
+
+def c_baseline(exe, b_t: float, ref: dict, reps: int) -> dict:
+    """The largest step of DT_CANDIDATES that meets ACCURACY, then ``reps`` timed runs."""
+    chosen, tried = c_step(exe, b_t, ref)
     r = run_c(exe, b_t, ref["x0"], chosen, reps)
     return dict(dt=chosen, tried=tried, reps=reps, best_s=r["best_s"], median_s=r["median_s"],
                 per_s=1.0 / r["best_s"], per_s_median=1.0 / r["median_s"], steps=r["steps"],

@@ -97,6 +97,14 @@ def _params_file(path: pathlib.Path, b_t: float):
     path.write_text(json.dumps({k: float(getattr(p, k)) for k in bj.PARAM_NAMES}))
 
 
+def eval_argv(table, params, out, dtype: str = "float64") -> list[str]:
+    """The benchmark's ``biglide eval``: the smc-bs gain rows of ``table`` x T1, no
+    payload, on the parameters of ``params``, its table written to ``out``."""
+    return biglide("eval", "--controller", "smc-bs", "--gains", str(table), "--trajectories", "T1",
+                   "--dm", "0", "--params", str(params), "--no-progress", "--out", str(out),
+                   "--dtype", dtype)
+
+
 def _printed_rate(stdout: str):
     """The marginal rate a command printed ("marginal throughput N rollouts/s"), or None."""
     m = re.search(r"marginal throughput (\d+) rollouts/s", stdout)
@@ -122,9 +130,7 @@ def run_commands(*, b_t: float, samples: int = 100_000, eval_rows=(1024, 8192), 
             table = tmp / f"gains{n}.csv"
             _gain_table(table, n)
             out = tmp / f"eval{n}-{dtype}.csv"
-            r = timed(biglide("eval", "--controller", "smc-bs", "--gains", str(table),
-                              "--trajectories", "T1", "--dm", "0", "--params", str(params),
-                              "--no-progress", "--out", str(out), "--dtype", dtype), cache=cache)
+            r = timed(eval_argv(table, params, out, dtype), cache=cache)
             frame = pd.read_csv(out)
             return dict(r, rows=n, printed_marginal_per_s=_printed_rate(r["stdout"]),
                         stable=int(frame["stable"].sum()),

@@ -4,10 +4,10 @@ On these shared machines the C loop (one thread) and the two-device eval move ap
 one hour to the next (BENCHMARKS.md, log rows 89 and 92), so a ratio taken from figures
 measured minutes apart, as ``run.py``'s are, can land on either side of the eval's 5x
 target. Here each round measures both within seconds of each other: the C loop of
-``rollout.c`` at 1 ms (the step ``run.py`` finds it needs; best of ``--c-reps``
-repetitions), then a fresh ``biglide eval`` of the benchmark's 8,192 gain rows x T1
-(``commands.run_eval``'s command, on a compilation cache filled by a first run), whose
-printed marginal rate is taken.
+``rollout.c`` at the step ``run.py`` chooses for it (``baselines.c_step``, against the
+same DOP853 reference; best of ``--c-reps`` repetitions), then a fresh ``biglide eval``
+of the benchmark's 8,192 gain rows x T1 (``commands.eval_argv``, on a compilation cache
+filled by a first run), whose printed marginal rate is taken.
 
     python benchmarks/eval_vs_c.py --rounds 8
 
@@ -23,11 +23,9 @@ import statistics
 import tempfile
 
 import biglide_jax as bj
-from baselines import build_c, reference_equilibrium, run_c
-from commands import _gain_table, _params_file, _printed_rate, biglide, timed
+from baselines import build_c, c_step, reference, run_c
+from commands import _gain_table, _params_file, _printed_rate, eval_argv, timed
 from problem import ZETA
-
-C_STEP = 1e-3  # the largest of run.py's candidate steps that meets the accuracy for RK4
 
 
 def main(argv=None) -> int:
@@ -40,20 +38,21 @@ def main(argv=None) -> int:
     if args.rounds < 1 or args.rows < 1 or args.c_reps < 1:
         ap.error("--rounds, --rows and --c-reps must be positive")
     b_t = bj.calibrate_damping(bj.paper_params(), ZETA)
-    x0 = reference_equilibrium(b_t)
+    ref = reference(b_t)
     rounds = []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = pathlib.Path(tmp)
         exe, _ = build_c(tmp)
+        dt, _ = c_step(exe, b_t, ref)
+        if dt is None:
+            raise RuntimeError("the C loop meets the accuracy at none of the candidate steps")
         params, table, cache = tmp / "params.json", tmp / "gains.csv", tmp / "xla-cache"
         _params_file(params, b_t)
         _gain_table(table, args.rows)
-        argv_eval = biglide("eval", "--controller", "smc-bs", "--gains", str(table),
-                            "--trajectories", "T1", "--dm", "0", "--params", str(params),
-                            "--no-progress", "--out", str(tmp / "eval.csv"))
+        argv_eval = eval_argv(table, params, tmp / "eval.csv")
         timed(argv_eval, cache=cache, cwd=tmp)  # fills the cache: the rounds load, not compile
         for _ in range(args.rounds):
-            c = 1.0 / run_c(exe, b_t, x0, C_STEP, args.c_reps)["best_s"]
+            c = 1.0 / run_c(exe, b_t, ref["x0"], dt, args.c_reps)["best_s"]
             printed = _printed_rate(timed(argv_eval, cache=cache, cwd=tmp)["stdout"])
             if printed is None:
                 raise RuntimeError("biglide eval printed no marginal rate (too few rows?)")

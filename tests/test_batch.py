@@ -243,11 +243,7 @@ def _start_devices(n):
 
 
 def _result(proc):
-    try:
-        out, err = proc.communicate(timeout=600)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        raise
+    out, err = proc.communicate(timeout=600)
     assert proc.returncode == 0, err[-3000:]
     return json.loads(out.strip().splitlines()[-1])
 
@@ -257,7 +253,13 @@ def test_sharded_equals_unsharded():
     # runtime in the fast engine's program: sim/_runner.py); the two processes at once,
     # since each spends most of its time compiling on one core
     procs = [_start_devices(1), _start_devices(2)]
-    one, two = (_result(p) for p in procs)
+    try:
+        one, two = (_result(p) for p in procs)
+    finally:  # neither outlives the test when the other fails or times out
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
     assert one["devices"] == 1 and two["devices"] == 2
     assert one["rows"] == two["rows"]
     assert {r["engine"] for r in one["rows"]} >= {"fixed 2 ms"}
