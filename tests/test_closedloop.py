@@ -568,6 +568,35 @@ def test_equilibrium_start_with_a_steep_boundary_layer():
         assert -1e-3 < dy < 0.0, (eps, dy)
 
 
+def test_the_start_solve_stops_once_converged_for_every_member():
+    """Newton's stopping test does not wait on rounding: at the T2/T3 start (0.04, 0.06) m
+    the accelerations' rounding at the root is about optimistix's atol of 1e-13 m/s^2,
+    and in plain units some of these members ran all 100 iterations (and every vmapped
+    batch they were in with them: the start states cost a third of a 2 ms pass). Each
+    must stop within a few iterations of quadratic convergence at a root whose residual
+    is rounding."""
+    from biglide_jax.sim._closedloop import RefSample, _rest_residual, rest_root
+
+    ctrl = bj.make_controller("smc-bs", PARAMS)
+    P0 = jnp.array([0.04, 0.06])
+    gains = ctrl.default_gains(10.0, P0)
+    p = PARAMS.replace(zeta_t=0.6, b_t=bj.calibrate_damping(PARAMS, 0.6))
+    ref = RefSample(P0, jnp.zeros(2), jnp.zeros(2))
+
+    def solve(dm, m_a):
+        rplant = bj.ElasticPlant(p.replace(m_a=m_a), dm).for_root_solve()
+        rctrl = ctrl.for_root_solve()
+        z0 = jnp.concatenate([rplant.rest_state(P0)[:rplant.n_pos], rctrl.init_state()])
+        residual = lambda z: _rest_residual(rplant, rctrl, gains, ref, z)
+        sol = rest_root(residual, z0, 100)
+        return sol.stats["num_steps"], jnp.max(jnp.abs(residual(sol.value)))
+
+    dm, m_a = (a.ravel() for a in jnp.meshgrid(jnp.linspace(0.0, 0.8, 16), jnp.linspace(0.3, 0.5, 16)))
+    steps, residual = jax.jit(jax.vmap(solve))(dm, m_a)
+    assert int(jnp.max(steps)) <= 10, np.bincount(np.asarray(steps))
+    assert float(jnp.max(residual)) < 1e-11
+
+
 @pytest.mark.slow  # 10 s; rk4 is checked against diffrax's rk4 by default (test_fixedstep.py) and for accuracy by the benchmark
 def test_rk4_fixed_step_matches_tsit5():
     """``SolverConfig(solver="rk4", dt=...)`` is documented; it must run and be accurate."""

@@ -188,6 +188,27 @@ def _like(rs, ref):
     return tuple(jnp.broadcast_to(jnp.asarray(r, v.dtype), v.shape) for r, v in zip(rs, ref))
 
 
+# The unit (m/s^2 and the controller states' rates) of the residual the Newton solve
+# below sees. optimistix stops when the step is within rtol |z| + atol and the residual
+# within atol (1e-13), and the rounding of the accelerations at the root reaches
+# 1.4e-13 m/s^2, so in plain units some members never passed the residual's test and
+# ran all ``max_steps`` iterations, and each vmapped batch with them: 135 of 2,048
+# fallback members of a sweep (all at the start (+-0.04, 0.06) m), and the start states
+# of 256 such members took 21 ms, a third of a 2 ms pass. In units of 1,000 m/s^2 every member stops after
+# 3-8 iterations at a root within 5e-17 of the one before (the same largest residual,
+# 1.4e-13 m/s^2), 11 against 146 ms for the 2,048 (BENCHMARKS.md, log row 93).
+_RESIDUAL_UNIT = 1e3
+_NEWTON = optx.Newton(rtol=1e-11, atol=1e-13)
+
+
+def rest_root(residual, z_init, max_steps: int):
+    """optimistix's Newton solution of ``residual(z) = 0`` from ``z_init`` (the residual
+    in units of :data:`_RESIDUAL_UNIT`: Newton's iterates do not depend on them, its
+    stopping test does), not raising where it does not converge."""
+    return optx.root_find(lambda z_, _: residual(z_) / _RESIDUAL_UNIT, _NEWTON, z_init,
+                          max_steps=max_steps, throw=False)
+
+
 def equilibrium_state(plant, controller, gains, P0, *, max_steps: int = 100):
     """The closed loop at rest with the reference frozen at ``P0`` (MODEL.md).
 
@@ -213,11 +234,8 @@ def equilibrium_state(plant, controller, gains, P0, *, max_steps: int = 100):
     def residual(z, _):
         return _rest_residual(rplant, rctrl, gains, ref, z)
 
-    solver = optx.Newton(rtol=1e-11, atol=1e-13)
-
     def newton(f, z_init):
-        return optx.root_find(lambda z_, _: f(z_), solver, z_init, max_steps=max_steps,
-                              throw=False).value
+        return rest_root(f, z_init, max_steps).value
 
     z = jax.lax.custom_root(lambda z_: residual(z_, None), z0, newton, _dense_tangent_solve)
     x = jnp.concatenate([z[:n], jnp.zeros(n)])
