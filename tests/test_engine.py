@@ -412,6 +412,22 @@ def test_the_calls_of_a_pass_hold_every_member_once_and_waste_little(count):
     assert all(b - a > 128 or size < 256 for a, b, size, _ in calls)
 
 
+@pytest.mark.parametrize("count", [1, 8, 9, 17, 100, 513, 1735, 5000])
+def test_the_fallback_deals_its_members_over_calls_that_keep_their_order(count):
+    # Each member once; each call's queue in the order given (the longest first), at most
+    # a queue long; the members dealt in turn, so that every call (and device) gets a like
+    # share of the long and the short runs (sim/_engine.py, _fallback_calls).
+    import biglide_jax.sim._engine as engine_module
+    calls = engine_module._fallback_calls(count)
+    positions = np.concatenate([pos for pos, _, _, _ in calls])
+    np.testing.assert_array_equal(np.sort(positions), np.arange(count))
+    assert all(np.all(np.diff(pos) > 0) and pos.size <= size for pos, size, _, _ in calls)
+    n = len(calls)
+    assert all(np.array_equal(pos, np.arange(i, count, n)) for i, (pos, _, _, _) in enumerate(calls))
+    devices = jax.local_devices()
+    assert [dev for _, _, _, dev in calls] == [devices[i % len(devices)] for i in range(n)]
+
+
 def test_a_small_pass_is_not_split_into_calls_that_cost_more():
     # A call of 8 lanes costs about what one of 40 does (sim/_engine.py, _CALL_FLOOR): the
     # tuner's CMA-ES generation (9 candidates x 8 scenarios, calls of 64) goes in calls of

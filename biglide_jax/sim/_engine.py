@@ -386,10 +386,14 @@ def _gathered(outs):
 
 
 def _fallback_calls(count):
-    """The calls of the adaptive fallback for ``count`` members, ``[(first, end, members
-    of the call, lanes, device)]``: the members split evenly over calls of at most
-    :data:`FALLBACK_QUEUE` (at least one per device), each with :data:`FALLBACK_LANES`
-    lanes; calls of 8 where every call holds at most 8."""
+    """The calls of the adaptive fallback for ``count`` members, ``[(positions, members
+    of the call, lanes, device)]``: the members dealt over calls of at most
+    :data:`FALLBACK_QUEUE` (at least one per device) in turn, position ``j`` to call ``j
+    mod n`` (so that each call's queue keeps the order it is given, and every call, and
+    so every device, gets a like share of the members that stop early and late: in
+    consecutive runs of the order by failure time, every other call on the second
+    device, one device held about 10 % more of a sweep chunk's steps than the other),
+    each with :data:`FALLBACK_LANES` lanes; calls of 8 where every call holds at most 8."""
     devices = batch_devices()
     nd = len(devices)
     if count <= 8 * nd:
@@ -397,10 +401,8 @@ def _fallback_calls(count):
     else:
         size, lanes = FALLBACK_QUEUE, FALLBACK_LANES
         n_calls = _ceil(max(nd, _ceil(count, size)), nd) * nd
-    ends = [round(count * (i + 1) / n_calls) for i in range(n_calls)]
-    firsts = [0] + ends[:-1]
-    return [(a, b, size, lanes, devices[i % nd])
-            for i, (a, b) in enumerate(zip(firsts, ends)) if b > a]
+    positions = (np.arange(i, count, n_calls) for i in range(n_calls))
+    return [(pos, size, lanes, devices[i % nd]) for i, pos in enumerate(positions) if pos.size]
 
 
 def _adaptive_pass(args, starts, members, controller, fallback: SolverConfig):
@@ -409,14 +411,15 @@ def _adaptive_pass(args, starts, members, controller, fallback: SolverConfig):
     the calls of :func:`_fallback_calls` (each padded with copies of its first member,
     which its queue never runs), dispatched before any result is read."""
     arrays, local_ctrl, outs = args + tuple(starts), {}, []
-    for a, b, size, lanes, dev in _fallback_calls(len(members)):
-        idx = _padded(members, a, b, size)
+    for pos, size, lanes, dev in _fallback_calls(len(members)):
+        idx = _padded(members[pos], 0, pos.size, size)
         ctrl = local_ctrl.setdefault(dev, jax.device_put(controller, dev))
         p, g, t, x0, c0, f0 = (jax.device_put(_take(x, idx), dev) for x in arrays)
-        outs.append((b - a, _adaptive_jit(
-            p, ctrl, g, t, x0, c0, f0, np.int32(b - a), fallback.solver, fallback.rtol,
+        outs.append((pos, _adaptive_jit(
+            p, ctrl, g, t, x0, c0, f0, np.int32(pos.size), fallback.solver, fallback.rtol,
             fallback.atol, fallback.max_steps, lanes)))
-    return _gathered(outs)
+    order = np.argsort(np.concatenate([pos for pos, _ in outs]), kind="stable")
+    return {k: v[order] for k, v in _gathered([(pos.size, o) for pos, o in outs]).items()}
 
 
 def engine_labels(engine, levels, float32=None) -> list[str]:
@@ -573,10 +576,13 @@ def run_members(plants, controller, gains, trajectories, *, engine="fast",
         pending = pending[refine]
     pending = np.sort(np.concatenate(adaptive + [pending]))
     if pending.size:
-        # In order of their fixed-step failure times: an adaptive call steps until its
-        # last member has stopped, so members that stop together share calls. (The order
-        # changes no member's numbers: the driver's lanes are independent.)
-        pending = pending[np.argsort(out["t_end"][pending], kind="stable")]
+        # The longest first, by their fixed-step failure times (the horizon where none):
+        # a lane takes the next member of its call's queue when its own stops, so a call
+        # ends with the last members it loaded, and the short ones make the shortest
+        # tail. On 1,024 fallback runs of a sweep on 128 lanes, 32,683 iterations against
+        # 35,011 the shortest first (90 against 84 % of the lane-steps busy; BENCHMARKS.md,
+        # log row 93). (The order changes no member's numbers: the lanes are independent.)
+        pending = pending[np.argsort(-out["t_end"][pending], kind="stable")]
         ref = _adaptive_pass(args, starts, pending, controller, eng.fallback)
         for k in METRIC_KEYS:
             out[k][pending] = ref[k]
