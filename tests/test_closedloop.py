@@ -575,19 +575,15 @@ def test_the_start_solve_stops_once_converged_for_every_member():
     batch they were in with them: the start states cost a third of a 2 ms pass). Each
     must stop within a few iterations of quadratic convergence at a root whose residual
     is rounding."""
-    from biglide_jax.sim._closedloop import RefSample, _rest_residual, rest_root
+    from biglide_jax.sim._closedloop import rest_problem, rest_root
 
     ctrl = bj.make_controller("smc-bs", PARAMS)
     P0 = jnp.array([0.04, 0.06])
     gains = ctrl.default_gains(10.0, P0)
     p = PARAMS.replace(zeta_t=0.6, b_t=bj.calibrate_damping(PARAMS, 0.6))
-    ref = RefSample(P0, jnp.zeros(2), jnp.zeros(2))
 
     def solve(dm, m_a):
-        rplant = bj.ElasticPlant(p.replace(m_a=m_a), dm).for_root_solve()
-        rctrl = ctrl.for_root_solve()
-        z0 = jnp.concatenate([rplant.rest_state(P0)[:rplant.n_pos], rctrl.init_state()])
-        residual = lambda z: _rest_residual(rplant, rctrl, gains, ref, z)
+        residual, z0 = rest_problem(bj.ElasticPlant(p.replace(m_a=m_a), dm), ctrl, gains, P0)
         sol = rest_root(residual, z0, 100)
         return sol.stats["num_steps"], jnp.max(jnp.abs(residual(sol.value)))
 

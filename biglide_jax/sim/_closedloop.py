@@ -194,9 +194,10 @@ def _like(rs, ref):
 # 1.4e-13 m/s^2, so in plain units some members never passed the residual's test and
 # ran all ``max_steps`` iterations, and each vmapped batch with them: 135 of 2,048
 # fallback members of a sweep (all at the start (+-0.04, 0.06) m), and the start states
-# of 256 such members took 21 ms, a third of a 2 ms pass. In units of 1,000 m/s^2 every member stops after
-# 3-8 iterations at a root within 5e-17 of the one before (the same largest residual,
-# 1.4e-13 m/s^2), 11 against 146 ms for the 2,048 (BENCHMARKS.md, log row 93).
+# of 256 such members took 21 ms, a third of a 2 ms pass. In units of 1,000 m/s^2 every
+# member stops after 3-8 iterations at a root within 5e-17 of the one before (the same
+# largest residual, 1.4e-13 m/s^2), 11 against 146 ms for the 2,048 (BENCHMARKS.md, log
+# row 93).
 _RESIDUAL_UNIT = 1e3
 _NEWTON = optx.Newton(rtol=1e-11, atol=1e-13)
 
@@ -207,6 +208,18 @@ def rest_root(residual, z_init, max_steps: int):
     stopping test does), not raising where it does not converge."""
     return optx.root_find(lambda z_, _: residual(z_) / _RESIDUAL_UNIT, _NEWTON, z_init,
                           max_steps=max_steps, throw=False)
+
+
+def rest_problem(plant, controller, gains, P0):
+    """The root problem of :func:`equilibrium_state`: ``(residual, z0)``, the residual of
+    the positions and controller state ``z`` (:func:`_rest_residual` with the reference
+    frozen at ``P0``) and the start of the solve, the plant's own rest state."""
+    rplant = plant.for_root_solve()
+    rctrl = controller.for_root_solve()
+    P0 = jnp.asarray(P0, dtype=float)
+    ref = RefSample(P0, jnp.zeros(2), jnp.zeros(2))
+    z0 = jnp.concatenate([rplant.rest_state(P0)[:rplant.n_pos], rctrl.init_state()])
+    return (lambda z: _rest_residual(rplant, rctrl, gains, ref, z)), z0
 
 
 def equilibrium_state(plant, controller, gains, P0, *, max_steps: int = 100):
@@ -223,29 +236,21 @@ def equilibrium_state(plant, controller, gains, P0, *, max_steps: int = 100):
     cache, so every gradient program of the tuner was compiled again in every run
     (BENCHMARKS.md, log row 58).
     """
-    rplant = plant.for_root_solve()
-    rctrl = controller.for_root_solve()
-    P0 = jnp.asarray(P0, dtype=float)
-    ref = RefSample(P0, jnp.zeros(2), jnp.zeros(2))
-    n = rplant.n_pos
-    x0 = rplant.rest_state(P0)
-    z0 = jnp.concatenate([x0[:n], rctrl.init_state()])
-
-    def residual(z, _):
-        return _rest_residual(rplant, rctrl, gains, ref, z)
+    residual, z0 = rest_problem(plant, controller, gains, P0)
+    n = plant.n_pos
 
     def newton(f, z_init):
         return rest_root(f, z_init, max_steps).value
 
-    z = jax.lax.custom_root(lambda z_: residual(z_, None), z0, newton, _dense_tangent_solve)
+    z = jax.lax.custom_root(residual, z0, newton, _dense_tangent_solve)
     x = jnp.concatenate([z[:n], jnp.zeros(n)])
-    res = residual(z, None)
+    res = residual(z)
     # Judged by the residual, not by Newton's own stopping test: with a steep boundary
     # layer (eps <= 3e-3) rounding keeps |f| above Newton's atol at a root it has found.
     ok = jnp.all(jnp.isfinite(z)) & (jnp.max(jnp.abs(res)) < 1e-6) & (plant.failure_flags(x) == 0)
     flag = jnp.where(ok, 0, FLAG_NO_EQUILIBRIUM).astype(jnp.int32)
     # A failed solve still starts from a finite state, so the batch carries on cleanly.
-    x = jnp.where(ok, x, plant.rest_state(P0))
+    x = jnp.where(ok, x, plant.rest_state(jnp.asarray(P0, dtype=float)))
     c = jnp.where(ok, z[n:], controller.init_state())
     return x, c, flag
 
